@@ -181,6 +181,7 @@ class Stack:
     node are matched on ``joint_states``, so that the stream is complete from its start.
     """
 
+    KINEMATICS_ARGS = ('-p', 'wait_for_subscribers:=1')
     TOPICS = ('joint_states', 'probe/point', 'probe/pose', 'target/request',
               'target/accepted', 'target/rejected', '/diagnostics')
 
@@ -192,7 +193,10 @@ class Stack:
         self.procs: dict[str, Proc] = {}
         self.procs['recorder'] = recorder_proc(bag, tmp, self.TOPICS,
                                                extra=['--config', str(CONFIG)])
-        self.procs['kinematics'] = node_proc('kinematics_node', tmp, tag='kinematics_1')
+        # the kinematics node takes no sample before the recorder matched its probe/*
+        # publishers (wait_for_subscribers), so every point it publishes is recorded
+        self.procs['kinematics'] = node_proc('kinematics_node', tmp, *self.KINEMATICS_ARGS,
+                                             tag='kinematics_1')
         self.procs['guard'] = node_proc('workspace_guard_node', tmp)
         # the recorder and the kinematics node subscribe joint_states
         wait_for(lambda: probe.count_subscribers('joint_states') >= 2
@@ -205,7 +209,8 @@ class Stack:
             '-p', 'simulator.true_geometry:=nominal', *sim_args)
 
     def restart_kinematics(self, n: int) -> Proc:
-        self.procs['kinematics'] = node_proc('kinematics_node', self.tmp, tag=f'kinematics_{n}')
+        self.procs['kinematics'] = node_proc('kinematics_node', self.tmp, *self.KINEMATICS_ARGS,
+                                             tag=f'kinematics_{n}')
         return self.procs['kinematics']
 
     def stop(self) -> dict[str, int]:

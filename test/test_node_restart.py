@@ -113,18 +113,25 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
     diag_gap = float(np.diff(times).max()) * 1e-9
     restart = int(np.argmax(np.diff(times))) + 1       # first status after the gap
     assert diag_gap >= GAP_S and float(np.diff(sim_times).max()) * 1e-9 < 1.6
-    # a fresh process: its count is the probe points published since it started, not
-    # the killed process's count plus those
-    gap_end = int(pp.stamp_ns[np.argmax(np.diff(pp.stamp_ns)) + 1])
-    n_after = int(np.count_nonzero((pp.stamp_ns >= gap_end)
-                                   & (pp.log_time_ns <= times[restart])))
-    fresh, continuing = n_after, counts[restart - 1] + n_after
     assert counts[restart - 1] > 0
-    assert abs(counts[restart] - fresh) < abs(counts[restart] - continuing), \
-        (counts[restart - 1], counts[restart], n_after)
+    # a fresh process: its count is exactly the probe points it published, all of which
+    # are in the bag (it took no sample before the recorder matched: wait_for_subscribers);
+    # a counter carried over from the killed process would add that one's count
+    gap_end = int(pp.stamp_ns[np.argmax(np.diff(pp.stamp_ns)) + 1])
+    first = next(i for i in range(restart, len(kin_diag)) if counts[i] > 0)
+    last_stamp = int(kin_diag[first][1]['last_stamp_ns'])
+    assert kin_diag[first][1]['state'] == 'measuring'
+    assert kin_diag[first][1]['started_without_subscribers'] == 'False'
+    n_after = int(np.count_nonzero((pp.stamp_ns >= gap_end) & (pp.stamp_ns <= last_stamp)))
+    assert counts[first] == n_after, (counts[restart - 1], counts[first], n_after)
+    # and so for its last recorded status: nothing it published went unrecorded
+    last = kin_diag[-1][1]
+    assert int(np.count_nonzero((pp.stamp_ns >= gap_end)
+                                & (pp.stamp_ns <= int(last['last_stamp_ns'])))) \
+        == int(last['count'])
     print(f'restart: joint_states {len(js)} (missing {js_missing}), probe/point {len(pp)} '
           f'(missing {pp_missing}, largest gap {pp_gap * PERIOD_NS * 1e-9:.3f} s), kinematics '
-          f'diagnostics gap {diag_gap:.3f} s, count {counts[restart - 1]} -> {counts[restart]}'
+          f'diagnostics gap {diag_gap:.3f} s, count {counts[restart - 1]} -> {counts[first]}'
           f' ({n_after} probe points of the new process recorded by then)'
           f', interferometer diagnostics max interval '
           f'{float(np.diff(sim_times).max()) * 1e-9:.3f} s')

@@ -238,3 +238,43 @@ def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_fa
     assert len(sim_points) == 1
     assert (sim_points[0].header.stamp.sec, sim_points[0].header.stamp.nanosec) == (
         divmod(hour_ago + 1000, 10**9))
+
+
+def test_kinematics_waits_for_its_subscribers_before_taking_samples(ros_context,
+                                                                    harness_factory) -> None:
+    # wait_for_subscribers = 1: no joint_states subscription (so no sample taken, nothing
+    # published that a recorder would miss) until probe/point and probe/pose are matched
+    node = KinematicsNode(context=ros_context,
+                          parameter_overrides=[Parameter('wait_for_subscribers', value=1)])
+    h = harness_factory(node)
+    pub = h.probe.create_publisher(JointState, 'joint_states', 1000)
+    for _ in range(20):
+        h.spin()
+    assert node.state == 'waiting_for_subscribers'
+    assert pub.get_subscription_count() == 0
+    poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
+    wait_for(lambda: node._pub_pose.get_subscription_count() == 1, 5.0, h.spin, 'pose matched')
+    for _ in range(20):
+        h.spin()
+    assert node.state == 'waiting_for_subscribers'  # probe/point has no subscriber yet
+    points = h.listen(PointStamped, 'probe/point')
+    wait_for(lambda: node.state == 'measuring' and pub.get_subscription_count() == 1, 5.0,
+             h.spin, 'both matched, joint_states subscribed')
+    assert not node.started_without_subscribers
+    legs = inverse(np.array([0.0, 0.01, 0.4]), CmmConfig().geometry)
+    pub.publish(joint_state(1_000, legs, [0, 0, 0]))
+    wait_for(lambda: poses and points, 5.0, h.spin, 'first sample published')
+    assert node._status()[2]['last_stamp_ns'] == 1_000
+
+
+def test_kinematics_wait_for_subscribers_times_out_with_a_warning(ros_context,
+                                                                   harness_factory) -> None:
+    node = KinematicsNode(context=ros_context, parameter_overrides=[
+        Parameter('wait_for_subscribers', value=1),
+        Parameter('wait_for_subscribers_timeout', value=0.2)])
+    h = harness_factory(node)
+    wait_for(lambda: node.state == 'measuring', 5.0, h.spin, 'start after the timeout')
+    assert node.started_without_subscribers
+    level, message, values = node._status()
+    assert level == DiagnosticStatus.WARN
+    assert 'started without' in message and values['started_without_subscribers'] is True

@@ -78,8 +78,8 @@ def test_guard_process_verdicts(probe) -> None:
     node, spin = probe
     accepted: list = []
     rejected: list = []
-    node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10)
-    node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
+    sub_acc = node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10)
+    sub_rej = node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
     pub = node.create_publisher(PointStamped, 'target/request', 10)
     proc = start('workspace_guard_node')
 
@@ -89,9 +89,10 @@ def test_guard_process_verdicts(probe) -> None:
         m.point.x, m.point.y, m.point.z = xyz
         pub.publish(m)
     try:
-        wait_for(lambda: pub.get_subscription_count() > 0
-                 and node.count_publishers('target/rejected') > 0, 20.0, spin,
-                 'guard process discovered')
+        # matched both ways (not only seen in the graph): no verdict can be lost
+        wait_for(lambda: pub.get_subscription_count() > 0 and sub_acc.get_publisher_count() > 0
+                 and sub_rej.get_publisher_count() > 0, 20.0, spin,
+                 'guard process matched')
         for xyz in [(0.0, 0.0, 0.6), (0.05, 0.05, 0.45), (0.0, 0.01, 0.4)]:
             request(xyz)
         wait_for(lambda: len(rejected) >= 2 and accepted, 10.0, spin, 'three verdicts')

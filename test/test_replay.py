@@ -141,16 +141,17 @@ def test_replayed_joint_states_into_fresh_kinematics_node_reproduce_points(ros_c
     kin = kin_mod.KinematicsNode(context=ros_context)
     got: list[bytes] = []
     sink = Node('sink3', context=ros_context)
-    sink.create_subscription(PointStamped, '/probe/point', got.append,
-                             QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE),
-                             raw=True)
+    sink_sub = sink.create_subscription(PointStamped, '/probe/point', got.append,
+                                        QoSProfile(depth=5000,
+                                                   reliability=ReliabilityPolicy.RELIABLE),
+                                        raw=True)
     replay = BagReplay(bag, ['joint_states'], autostart=False, context=ros_context)
     ex = SingleThreadedExecutor(context=ros_context)
     for n in (kin, sink, replay):
         ex.add_node(n)
     spin = lambda: ex.spin_once(timeout_sec=0.005)  # noqa: E731
     wait_for(lambda: replay._pubs['/joint_states'].get_subscription_count() >= 1
-             and sink.count_publishers('/probe/point') >= 1, 10.0, spin, 'graph')
+             and sink_sub.get_publisher_count() >= 1, 10.0, spin, 'graph')
     replay.play()
     wait_for(lambda: len(got) >= N, 30.0, spin, 'kinematics_node outputs')
     ex.shutdown()

@@ -97,9 +97,10 @@ def test_replay_sample_into_fresh_kinematics_node_reproduces_recorded_points(ros
     kin = KinematicsNode(context=ros_context)
     got: list[bytes] = []
     sink = Node('sample_sink', context=ros_context)
-    sink.create_subscription(PointStamped, '/probe/point', got.append,
-                             QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE),
-                             raw=True)
+    sink_sub = sink.create_subscription(PointStamped, '/probe/point', got.append,
+                                        QoSProfile(depth=5000,
+                                                   reliability=ReliabilityPolicy.RELIABLE),
+                                        raw=True)
     replay = BagReplay(SAMPLE, ['joint_states'], rate=4.0, autostart=False, context=ros_context)
     ex = SingleThreadedExecutor(context=ros_context)
     for n in (kin, sink, replay):
@@ -108,7 +109,7 @@ def test_replay_sample_into_fresh_kinematics_node_reproduces_recorded_points(ros
         def spin() -> None:
             ex.spin_once(timeout_sec=0.005)
         wait_for(lambda: replay._pubs['/joint_states'].get_subscription_count() >= 1
-                 and sink.count_publishers('/probe/point') >= 1, 10.0, spin, 'graph')
+                 and sink_sub.get_publisher_count() >= 1, 10.0, spin, 'graph')
         replay.play()
         wait_for(lambda: len(got) >= len(recorded), 30.0, spin, 'all probe points')
     finally:

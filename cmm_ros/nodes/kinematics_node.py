@@ -81,6 +81,13 @@ def node_specs() -> list[ParamSpec]:
                   'stamps are processed; a live machine sets e.g. 1.0', 's', 0.0, 3600.0),
         ParamSpec('hardware_id', 'cmm-kinematics', 'hardware_id in /diagnostics',
                   read_only=True),
+        ParamSpec('wait_for_subscribers', 0, 'take no sample until probe/point and probe/pose '
+                  'each have at least this many matched subscriptions (e.g. 1 for a '
+                  'recorder), so that a (re)started node publishes nothing a known '
+                  'subscriber misses; 0 = start at once', '', 0, 100, read_only=True),
+        ParamSpec('wait_for_subscribers_timeout', 30.0, 'after this long without them, start '
+                  'anyway, with a warning and started_without_subscribers in /diagnostics',
+                  's', 0.0, 3600.0, read_only=True),
     ]
 
 
@@ -110,10 +117,46 @@ class KinematicsNode(Node):
         self.blocks = 0
         self.block_samples = 0
         self.diagnostics = diag.Diagnostics(self, v['hardware_id'], self._status)
+        self._sub_qos, self._sub_bqos = qos, bqos
+        self._sub: Any = None
+        self._sub_block: Any = None
+        self.state = 'waiting_for_subscribers'
+        self.started_without_subscribers = False
+        self._wait_for = int(v['wait_for_subscribers'])
+        self._wait_deadline = time.monotonic() + float(v['wait_for_subscribers_timeout'])
+        self._gate: Any = None
+        if self._wait_for and not self._subscribers_matched():
+            self.get_logger().info(f'waiting for {self._wait_for} subscriber(s) of probe/point '
+                                   f'and probe/pose before taking joint_states')
+            self._gate = self.create_timer(0.02, self._check_gate)
+        else:
+            self._start_measuring()
+
+    def _subscribers_matched(self) -> bool:
+        return min(self._pub_point.get_subscription_count(),
+                   self._pub_pose.get_subscription_count()) >= self._wait_for
+
+    def _check_gate(self) -> None:
+        matched = self._subscribers_matched()
+        if not matched and time.monotonic() < self._wait_deadline:
+            return
+        if not matched:
+            self.started_without_subscribers = True
+            self.get_logger().warning(
+                f'wait_for_subscribers: fewer than {self._wait_for} subscriber(s) of probe/* '
+                'after wait_for_subscribers_timeout; measuring anyway (a late subscriber '
+                'misses the first points)')
+        self.destroy_timer(self._gate)
+        self._gate = None
+        self._start_measuring()
+
+    def _start_measuring(self) -> None:
+        """Subscribe the leg streams: from here on every accepted sample is published."""
         self._sub = self.create_subscription(JointState, 'joint_states', self._on_joint_state,
-                                             qos)
+                                             self._sub_qos)
         self._sub_block = self.create_subscription(PointCloud2, 'joint_states_block',
-                                                   self._on_block, bqos)
+                                                   self._on_block, self._sub_bqos)
+        self.state = 'measuring'
 
     def _configure(self, params: NodeParameters) -> None:
         cfg = params.config
@@ -246,7 +289,13 @@ class KinematicsNode(Node):
         if d.rejected:
             level = diag.WARN
             message = f'{sum(d.rejected.values())} sample(s) refused'
-        return level, message, {'samples_accepted': d.count, 'geometry': self.geometry.name,
+        if self.started_without_subscribers:
+            level = diag.WARN
+            message = 'started without its wait_for_subscribers; ' + message
+        return level, message, {'state': self.state,
+                                'started_without_subscribers': self.started_without_subscribers,
+                                'last_stamp_ns': self._last_stamp,
+                                'samples_accepted': d.count, 'geometry': self.geometry.name,
                                 'frame_id': self.frame_id, 'blocks': self.blocks,
                                 'block_samples': self.block_samples}
 
