@@ -399,7 +399,9 @@ def test_invalid_parameter_refused_at_start_and_live(ros_context, name, value, w
     match = 'collinear' if what == 'collinear joints' else name.replace('.', r'\.')
     with pytest.raises(ParameterError, match=match):
         KinematicsNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
-    node = WorkspaceGuardNode(context=ros_context)
+    # live changes allowed, so that the value checks are reached (locked by default)
+    node = WorkspaceGuardNode(context=ros_context,
+                              parameter_overrides=[Parameter('allow_live_changes', value=True)])
     try:
         before = node.get_parameter(name).value
         res = node.set_parameters([Parameter(name, value=value)])[0]

@@ -233,7 +233,8 @@ def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_fa
     wait_for(lambda: sim.get_clock().now().nanoseconds == hour_ago, 5.0, h.spin, '/clock')
     sim_pub.publish(joint_state(hour_ago + 1000, legs, [0, 0, 0]))
     sim_pub.publish(joint_state(time.time_ns(), legs, [0, 0, 0]))  # an hour "in the future"
-    wait_for(lambda: sim_points and sim.diagnostics.rejected.get('stale'), 5.0, h.spin,
+    # an hour ahead: refused 'future' (max_future, 5 s by default) before the age check
+    wait_for(lambda: sim_points and sim.diagnostics.rejected.get('future'), 5.0, h.spin,
              'sim-time samples processed')
     assert len(sim_points) == 1
     assert (sim_points[0].header.stamp.sec, sim_points[0].header.stamp.nanosec) == (

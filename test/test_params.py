@@ -55,7 +55,8 @@ def test_descriptors_have_ranges_and_descriptions(ros_context) -> None:
         descs = node.describe_parameters(names)
         for name, d in zip(names, descs, strict=True):
             assert d.description, name
-            if name not in ('preset', 'tolerance.convention', 'hardware_id'):
+            if name not in ('preset', 'tolerance.convention', 'hardware_id',
+                            'allow_live_changes', 'guard.accept_unstamped'):
                 assert d.floating_point_range or d.integer_range, name
         assert node.describe_parameters(['preset'])[0].read_only
     finally:
@@ -63,7 +64,8 @@ def test_descriptors_have_ranges_and_descriptions(ros_context) -> None:
 
 
 def test_live_change_refused_with_reason_and_valid_one_applied(ros_context) -> None:
-    node = WorkspaceGuardNode(context=ros_context)
+    node = WorkspaceGuardNode(context=ros_context,   # limits are locked by default
+                              parameter_overrides=[Parameter('allow_live_changes', value=True)])
     try:
         bad = node.set_parameters([Parameter('geometry.l_min', value=0.6)])[0]
         assert not bad.successful and 'geometry.l_min' in bad.reason

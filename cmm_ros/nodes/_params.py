@@ -12,13 +12,21 @@ cross-field consistency goes through :func:`cmm_ros.core.config.config_from_para
 - At a live change, the on-set callback refuses an invalid set with a
   ``SetParametersResult`` whose ``reason`` names the parameter; a valid set is applied
   atomically and the node's ``on_change`` hook receives the new values.
+- Safety limits (``ParamSpec.safety``: every ``geometry.*`` and ``tolerance.*``
+  parameter and the nodes' limits, e.g. ``guard.*``, ``range_margin``) are locked at
+  start: a live change is refused (reason ``... is locked ...``) unless the node was
+  started with the read-only ``allow_live_changes:=true`` (default false:
+  docs/nodes.md, "Locked limits").
+- Every accepted live change is logged (``parameter NAME: OLD -> NEW``), counted and
+  shown on ``/diagnostics`` (``param_changes``, ``last_param_change``), beside the
+  current values of the safety parameters (:meth:`NodeParameters.diagnostic_values`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from rcl_interfaces.msg import (
@@ -57,6 +65,9 @@ class ParamSpec:
     high: float | None = None
     read_only: bool = False
     choices: tuple[str, ...] | None = None
+    #: A safety limit or the geometry it is computed from: locked at start unless
+    #: ``allow_live_changes`` (and always shown on /diagnostics).
+    safety: bool = False
 
     def descriptor(self) -> ParameterDescriptor:
         text = self.description + (f' [{self.unit}]' if self.unit else '')
@@ -120,6 +131,10 @@ def geometry_specs(prefix: str, base: Geometry, what: str) -> list[ParamSpec]:
     ]
 
 
+def _safety(specs: Sequence[ParamSpec]) -> list[ParamSpec]:
+    return [replace(s, safety=True) for s in specs]
+
+
 def shared_specs(base: Geometry) -> list[ParamSpec]:
     """``geometry.*`` (defaults from the preset ``base``) and ``tolerance.*``."""
     t = Tolerances().to_dict()
@@ -140,8 +155,13 @@ def shared_specs(base: Geometry) -> list[ParamSpec]:
         ParamSpec('tolerance.coverage_factor', 3.0, 'k of the normal convention', '',
                   1e-3, 100.0),
     ]
-    return geometry_specs('geometry.', base, 'nominal geometry') + tol
+    return _safety(geometry_specs('geometry.', base, 'nominal geometry') + tol)
 
+
+ALLOW_LIVE_SPEC = ParamSpec(
+    'allow_live_changes', False, 'accept live changes (parameter service) of the safety '
+    'limits and the geometry (geometry.*, tolerance.*, the node\'s limits); false: they are '
+    'locked at start (docs/nodes.md, "Locked limits")', read_only=True)
 
 PRESET_SPEC = ParamSpec('preset', 'design',
                         'base parameter set; geometry.* values override it', read_only=True,
@@ -185,9 +205,13 @@ class NodeParameters:
         PRESET_SPEC.check(self.values['preset'])
         base = preset(self.values['preset'])
         self.specs: dict[str, ParamSpec] = {PRESET_SPEC.name: PRESET_SPEC}
-        for spec in [*shared_specs(base), *specs]:
+        for spec in [ALLOW_LIVE_SPEC, *shared_specs(base), *specs]:
             self.specs[spec.name] = spec
             self._declare(spec)
+        self.allow_live_changes = bool(self.values['allow_live_changes'])
+        #: Accepted live changes so far, and the last one (``name: old -> new``).
+        self.changes = 0
+        self.last_change = ''
         self.config = self.validate(self.values)
         self._pending: tuple[dict[str, Any], CmmConfig] | None = None
         node.add_on_set_parameters_callback(self._on_set)
@@ -224,8 +248,18 @@ class NodeParameters:
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         merged = dict(self.values)
         for p in params:
-            if p.name in self.specs:
-                merged[p.name] = _plain(p.value)
+            spec = self.specs.get(p.name)
+            if spec is None:
+                continue
+            value = _plain(p.value)
+            if (spec.safety and not self.allow_live_changes
+                    and value != self.values.get(p.name)):
+                self._pending = None
+                reason = (f'{p.name} is locked: safety limits and geometry are fixed at start '
+                          '(start the node with allow_live_changes:=true to change them live)')
+                self._node.get_logger().warning(f'refused live change of {reason}')
+                return SetParametersResult(successful=False, reason=reason)
+            merged[p.name] = value
         try:
             config = self.validate(merged)
         except ParameterError as exc:
@@ -237,10 +271,30 @@ class NodeParameters:
     def _post_set(self, params: list[Parameter]) -> None:
         if self._pending is None:
             return
+        old = self.values
         self.values, self.config = self._pending
         self._pending = None
+        log = self._node.get_logger()
+        for name in sorted(self.values):
+            if self.values[name] != old.get(name):
+                self.changes += 1
+                self.last_change = f'{name}: {old.get(name)!r} -> {self.values[name]!r}'
+                log.warning(f'parameter {self.last_change}')
         if self._on_change is not None:
             self._on_change(self)
+
+    def diagnostic_values(self) -> dict[str, Any]:
+        """The safety parameters' current values (``param.NAME``, arrays as text) and the
+        live-change bookkeeping, for ``/diagnostics``."""
+        out: dict[str, Any] = {'allow_live_changes': self.allow_live_changes,
+                               'param_changes': self.changes,
+                               'last_param_change': self.last_change}
+        for name, spec in self.specs.items():
+            if spec.safety:
+                v = self.values[name]
+                out[f'param.{name}'] = (' '.join(repr(float(x)) for x in v)
+                                        if isinstance(v, list) else v)
+        return out
 
 
 def _plain(value: Any) -> Any:

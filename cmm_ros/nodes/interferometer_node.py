@@ -24,6 +24,7 @@ is limited to 10 kHz).
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -34,10 +35,11 @@ from sensor_msgs.msg import JointState, PointCloud2
 
 from ..core.config import CmmConfig
 from ..core.geometry import Geometry
+from ..core.guard import GuardLimits, WorkspaceGuard
 from ..core.simulator import PICOMETRE, BeamSettings, VirtualMachine, draw_true_geometry
 from . import _diagnostics as diag
 from ._batch import pack_legs
-from ._messages import CMM_FRAME, joint_state, point_from_msg
+from ._messages import joint_state, point_from_msg
 from ._params import NodeParameters, ParamSpec, geometry_specs
 from ._qos import DEFAULT_DEPTH, command_qos, data_qos
 
@@ -155,6 +157,7 @@ class InterferometerNode(Node):
         if self.block_size:
             self._pub_block = self.create_publisher(PointCloud2, 'joint_states_block',
                                                     data_qos(v['qos.block_depth']))
+        self._check_guard = self._target_guard(self.params)
         self._sub = self.create_subscription(PointStamped, 'target/accepted', self._on_target,
                                              command_qos())
         self._t0_ns = self.get_clock().now().nanoseconds
@@ -177,6 +180,11 @@ class InterferometerNode(Node):
             f'{self.rate_hz:g} Hz; true geometry '
             f'{v["simulator.true_geometry"]} (seed {self.seed})')
 
+    @staticmethod
+    def _target_guard(params: NodeParameters) -> WorkspaceGuard:
+        """The guard's geometric checks with this node's nominal geometry (no sigma limit)."""
+        return WorkspaceGuard(params.config, GuardLimits(sigma_max=sys.float_info.max))
+
     # ------------------------------------------------------------------ callbacks
     def _apply_live(self, params: NodeParameters) -> None:
         v = params.values
@@ -187,22 +195,43 @@ class InterferometerNode(Node):
         m.noise_sigma = float(v['simulator.noise_sigma'])
         m.quantum = float(v['simulator.quantum'])
         m.beam = BeamSettings(v['simulator.beam.rate'], v['simulator.beam.duration'])
+        self._check_guard = self._target_guard(params)
 
     def _now_s(self) -> float:
         """Current time on the sample clock, s since t_0, never before the last sample."""
         now = (self.get_clock().now().nanoseconds - self._t0_ns) * 1e-9
         return max(now, (self._next_k - 1) / self.rate_hz)
 
+    def _refuse_target(self, reason: str, detail: str) -> None:
+        self.targets_ignored += 1
+        self.diagnostics.refuse(reason, detail)
+        self.get_logger().warning(f'target refused: {reason}: {detail}',
+                                  throttle_duration_sec=1.0)
+
     def _on_target(self, msg: PointStamped) -> None:
-        if msg.header.frame_id != CMM_FRAME:
-            self.targets_ignored += 1
-            self.diagnostics.last_error = f'target in frame {msg.header.frame_id!r} ignored'
+        """Defence in depth: re-check what the guard accepted before moving.
+
+        finite, ``cmm_frame``, inside the frame triangle, z > 0 and every leg within
+        [l_min, l_max] by inverse kinematics with the nominal geometry: the
+        :class:`~cmm_ros.core.guard.WorkspaceGuard` checks without the sigma and cone
+        limits (those are the guard's policy, not the machine's). A refused target is
+        counted by reason (``rejected.<reason>`` on /diagnostics) and the machine keeps
+        its current target.
+        """
+        point = point_from_msg(msg)
+        decision = self._check_guard.decide(point, msg.header.frame_id)
+        if not decision.accepted and decision.reason in ('invalid', 'wrong_frame',
+                                                         'outside_frame', 'unreachable'):
+            numbers = ', '.join(f'{k}={v:.6g}' for k, v in decision.values.items()
+                                if math.isfinite(v))
+            where = f'frame {msg.header.frame_id!r}' if decision.reason == 'wrong_frame' \
+                else numbers
+            self._refuse_target(decision.reason, f'target {where} not moved to')
             return
         try:
-            self.machine.set_target(point_from_msg(msg), self._now_s())
+            self.machine.set_target(point, self._now_s())
         except ValueError as exc:
-            self.targets_ignored += 1
-            self.diagnostics.last_error = str(exc)
+            self._refuse_target('unreachable', str(exc))
             return
         self.targets += 1
 
@@ -296,6 +325,7 @@ class InterferometerNode(Node):
             'target_x': float(tgt[0]), 'target_y': float(tgt[1]), 'target_z': float(tgt[2]),
             'simulator_seed': self.seed,
             'true_geometry': self.params.values['simulator.true_geometry'],
+            **self.params.diagnostic_values(),
         }
 
 

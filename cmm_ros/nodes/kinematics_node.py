@@ -7,7 +7,10 @@ block, see docs/nodes.md) in ``frame_id`` (``cmm_frame``), stamped with the
 measurement's stamp.
 
 Refused samples (never published, counted by reason on ``/diagnostics``):
-``wrong_names``, ``wrong_length``, ``non_finite``, ``stamp_backwards`` (stamp earlier
+``wrong_names``, ``wrong_length``, ``non_finite``, ``invalid_stamp`` (``nanosec``
+>= 1e9), ``future`` (stamp more than ``max_future`` ahead of the node's clock; on by
+default, so that one sample stamped years ahead cannot make every later sample
+``stamp_backwards``), ``stamp_backwards`` (stamp earlier
 than the last accepted one), ``stale`` (stamp further than ``max_sample_age`` from the
 node's clock, when that check is on), ``out_of_range`` (a physical leg outside
 [l_min - range_margin, l_max + range_margin]), ``inconsistent`` (no real forward
@@ -24,6 +27,10 @@ valid, see ``_batch``) is solved in one vectorised call (``KinematicsModel.solve
 and published on ``probe/points_block`` (t x y z cxx cxy cxz cyy cyz czz status);
 refused samples stay in the block with NaN values and their status code, and are
 counted by reason like per-sample refusals.
+
+Loss: samples missing from the driver's stream are counted from the stamp grid
+(``samples_missing``, :class:`._sequence.StampGrid`; the period is ``stream.rate_hz``
+or learned from the stream), per-sample and batched.
 """
 
 from __future__ import annotations
@@ -48,13 +55,15 @@ from ._messages import (
 )
 from ._params import NodeParameters, ParamSpec
 from ._qos import DEFAULT_DEPTH, data_qos
+from ._sequence import StampGrid
 
 __all__ = ['KinematicsNode', 'main', 'node_specs', 'REFUSAL_REASONS']
 
 NAME = 'kinematics_node'
 
-REFUSAL_REASONS = ('wrong_names', 'wrong_length', 'non_finite', 'stamp_backwards', 'stale',
-                   'out_of_range', 'inconsistent', 'singular', 'bad_block')
+REFUSAL_REASONS = ('wrong_names', 'wrong_length', 'non_finite', 'invalid_stamp', 'future',
+                   'stamp_backwards', 'stale', 'out_of_range', 'inconsistent', 'singular',
+                   'bad_block')
 
 _DETAIL = {
     'non_finite': 'a non-finite position',
@@ -74,11 +83,19 @@ def node_specs() -> list[ParamSpec]:
                   'probe/points_block (RELIABLE; blocks, not samples)', '', 1, 10000,
                   read_only=True),
         ParamSpec('range_margin', 1e-6, 'accepted excess of a physical leg beyond '
-                  '[l_min, l_max]', 'm', 0.0, 1e-2),
+                  '[l_min, l_max]', 'm', 0.0, 1e-2, safety=True),
+        ParamSpec('max_future', 5.0, 'refuse a sample (reason future) stamped more than this '
+                  'ahead of the node clock, whatever max_sample_age; 0 = off (then one '
+                  'sample stamped far ahead blocks every later one as stamp_backwards)', 's',
+                  0.0, 3600.0, safety=True),
+        ParamSpec('stream.rate_hz', 0.0, 'rate of the driver\'s stamp grid, for counting '
+                  'missing samples (samples_missing); 0 = learn it from the stream', 'Hz',
+                  0.0, 1e7, read_only=True),
         ParamSpec('max_sample_age', 0.0, 'refuse a sample (reason stale) whose stamp is further '
                   'than this from the node clock (ROS time, so /clock under use_sim_time); '
                   '0 = off, the default, so that bag replays without /clock and synthetic '
-                  'stamps are processed; a live machine sets e.g. 1.0', 's', 0.0, 3600.0),
+                  'stamps are processed; a live machine sets e.g. 1.0', 's', 0.0, 3600.0,
+                  safety=True),
         ParamSpec('hardware_id', 'cmm-kinematics', 'hardware_id in /diagnostics',
                   read_only=True),
     ]
@@ -107,6 +124,7 @@ class KinematicsNode(Node):
         self._last_stamp = -1
         self._encoder = ProbeEncoder(self.frame_id)
         self._last_block_stamp = -1
+        self.grid = StampGrid(float(v['stream.rate_hz']))
         self.blocks = 0
         self.block_samples = 0
         self.diagnostics = diag.Diagnostics(self, v['hardware_id'], self._status)
@@ -121,6 +139,7 @@ class KinematicsNode(Node):
                                      float(params.values['range_margin']))
         self.geometry = cfg.geometry
         self._max_age_ns = int(float(params.values['max_sample_age']) * 1e9)
+        self._max_future_ns = int(float(params.values['max_future']) * 1e9)
 
     def _now_ns(self) -> int:
         """The node's ROS time in ns (wall time unless use_sim_time; 0 before any /clock)."""
@@ -128,6 +147,15 @@ class KinematicsNode(Node):
         if clock.ros_time_is_active:
             return int(clock.now().nanoseconds)
         return time.time_ns()
+
+    def _check_future(self, stamp_ns: int) -> None:
+        if not self._max_future_ns:
+            return
+        now = self._now_ns()
+        if now and stamp_ns - now > self._max_future_ns:
+            raise SampleError('future', f'stamp {stamp_ns} ns is {(stamp_ns - now) * 1e-9:.3f} s '
+                              f'ahead of the node clock (max_future '
+                              f'{self._max_future_ns * 1e-9:g} s)')
 
     def _check_age(self, stamp_ns: int) -> None:
         if not self._max_age_ns:
@@ -155,10 +183,14 @@ class KinematicsNode(Node):
     def _solve(self, msg: JointState) -> tuple[int, tuple[float, float, float],
                                                tuple[float, ...], int]:
         l1, l2, l3, stamp_ns = legs_tuple_from_joint_state(msg)
+        if msg.header.stamp.nanosec >= 1_000_000_000:
+            raise SampleError('invalid_stamp', f'nanosec {msg.header.stamp.nanosec} >= 1e9')
+        self._check_future(stamp_ns)
         if stamp_ns < self._last_stamp:
             raise SampleError('stamp_backwards',
                               f'stamp {stamp_ns} ns before the last {self._last_stamp} ns')
         self._check_age(stamp_ns)
+        self.grid.update(stamp_ns)
         status, p, c = self.model.solve_one(l1, l2, l3)
         return status, p, c, stamp_ns
 
@@ -201,13 +233,18 @@ class KinematicsNode(Node):
         SampleError
             ``stamp_backwards``: the block starts before the previous block's end.
         """
+        if msg.header.stamp.nanosec >= 1_000_000_000:
+            raise SampleError('invalid_stamp', f'block nanosec {msg.header.stamp.nanosec} >= 1e9')
         stamps, legs, _ = unpack_legs(msg)
         n = len(stamps)
+        if n:
+            self._check_future(int(stamps[-1]))
         if n and stamps[0] < self._last_block_stamp:
             raise SampleError('stamp_backwards', f'block stamp {int(stamps[0])} ns before '
                               f'the last {self._last_block_stamp} ns')
         if n:
             self._check_age(int(stamps[-1]))
+            self.grid.update(int(stamps[0]), int(stamps[-1]), n)
         # solved straight into the outgoing message's buffer (no (N, 3, 3) temporary)
         data, block = new_block(n, len(PROBE_FIELDS))
         t0 = int(stamps[0]) if n else 0
@@ -242,13 +279,21 @@ class KinematicsNode(Node):
 
     def _status(self) -> tuple[int, str, dict[str, Any]]:
         d = self.diagnostics
-        level, message = diag.OK, 'ok'
+        g = self.grid
+        parts = []
         if d.rejected:
-            level = diag.WARN
-            message = f'{sum(d.rejected.values())} sample(s) refused'
+            parts.append(f'{sum(d.rejected.values())} sample(s) refused')
+        if g.missing:
+            parts.append(f'{g.missing} sample(s) missing from the stream')
+        level, message = (diag.WARN, '; '.join(parts)) if parts else (diag.OK, 'ok')
         return level, message, {'samples_accepted': d.count, 'geometry': self.geometry.name,
                                 'frame_id': self.frame_id, 'blocks': self.blocks,
-                                'block_samples': self.block_samples}
+                                'block_samples': self.block_samples,
+                                'samples_missing': g.missing, 'missing_gaps': g.gaps,
+                                'missing_largest_gap': g.largest,
+                                'stream_off_grid_steps': g.off_grid,
+                                'stream_period_s': g.period_ns * 1e-9,
+                                **self.params.diagnostic_values()}
 
 
 def main(args: Sequence[str] | None = None) -> int:

@@ -9,11 +9,23 @@ precision): the target, the physical legs with ``l_min``/``l_max``, the frame ma
 the cone angle and its limit, ``sigma_principal`` = sqrt(lambda_max), ``sigma_max``,
 ``k95`` = 2.7955 and ``u95`` = k95 * sigma. The checks are
 :class:`cmm_ros.core.guard.WorkspaceGuard`.
+
+Before them, the request's stamp (docs/nodes.md, "Request stamps"):
+``invalid_stamp`` (``nanosec`` >= 1e9 or a negative ``sec``), ``stale`` (older than
+``guard.max_request_age`` on the node's clock), ``future`` (more than
+``guard.max_request_age`` ahead of it), ``no_clock`` (``use_sim_time`` and no
+``/clock`` yet: a request cannot be dated). A zero stamp (sec = nanosec = 0) means
+"unstamped, now" and is accepted unless ``guard.accept_unstamped`` is false.
+
+Requests lost before the guard saw them (its queue overflowed, the sender's history
+overwrote them, the guard was stopped) are counted from the publishers' sequence
+numbers (``requests_dropped`` on ``/diagnostics``, :mod:`._sequence`).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -27,6 +39,7 @@ from . import _diagnostics as diag
 from ._messages import point_from_msg
 from ._params import NodeParameters, ParamSpec
 from ._qos import command_qos
+from ._sequence import SequenceGaps, publisher_gids
 
 __all__ = ['WorkspaceGuardNode', 'main', 'node_specs']
 
@@ -37,11 +50,17 @@ def node_specs() -> list[ParamSpec]:
     """This node's own parameters."""
     return [
         ParamSpec('guard.sigma_max', 1e-6, 'limit on the largest principal standard deviation '
-                  'sqrt(lambda_max) of the predicted position covariance', 'm', 1e-12, 1.0),
+                  'sqrt(lambda_max) of the predicted position covariance', 'm', 1e-12, 1.0,
+                  safety=True),
         ParamSpec('guard.max_cone_angle', 0.0, 'spherical joint cone angle limit (angle between '
-                  'a leg and the z-axis); 0 = no limit', 'rad', 0.0, 1.5),
+                  'a leg and the z-axis); 0 = no limit', 'rad', 0.0, 1.5, safety=True),
         ParamSpec('guard.frame_margin', 0.0, 'minimum distance of the target from the frame '
-                  'triangle edges (xy)', 'm', 0.0, 1.0),
+                  'triangle edges (xy)', 'm', 0.0, 1.0, safety=True),
+        ParamSpec('guard.max_request_age', 2.0, 'refuse a request whose stamp is older '
+                  '(stale) or further ahead (future) than this on the node clock; 0 = no '
+                  'check', 's', 0.0, 3600.0, safety=True),
+        ParamSpec('guard.accept_unstamped', True, 'a zero stamp means "now" (true) or is '
+                  'refused as stale (false)', safety=True),
         ParamSpec('hardware_id', 'cmm-workspace-guard', 'hardware_id in /diagnostics',
                   read_only=True),
     ]
@@ -76,13 +95,84 @@ class WorkspaceGuardNode(Node):
                                                command_qos())
         self.diagnostics = diag.Diagnostics(self, self.params.values['hardware_id'],
                                             self._status)
-        self._sub = self.create_subscription(PointStamped, 'target/request', self._on_request,
+        self.requests = SequenceGaps(publisher_gids(self, self.resolve_topic_name(
+            'target/request')))
+        self._drain_ok = True
+        self._sub = self.create_subscription(PointStamped, 'target/request', self._on_taken,
                                              command_qos())
 
     def _configure(self, params: NodeParameters) -> None:
         self.guard = WorkspaceGuard(params.config, _limits(params.values))
+        self._max_age_ns = int(float(params.values['guard.max_request_age']) * 1e9)
+        self._unstamped = bool(params.values['guard.accept_unstamped'])
+
+    def _on_taken(self, msg: PointStamped) -> None:
+        """Executor callback (no message info), then what is queued, with its info.
+
+        Taking the queued requests directly gives their sequence numbers on any executor
+        (the EventsExecutor cannot pass message info to a callback); a loss can only
+        happen with a backlog, which is where the numbers are read.
+        """
+        self.requests.update(None)
+        self._on_request(msg)
+        sub = self._sub
+        if not self._drain_ok:
+            return
+        try:
+            for _ in range(1000):
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, False)
+                if taken is None:
+                    return
+                self.requests.update(taken[1])
+                self._on_request(taken[0])
+        except (AttributeError, TypeError, IndexError):  # other rclpy internals
+            self._drain_ok = False
+
+    def _now_ns(self) -> int | None:
+        """The node's ROS time (wall time unless use_sim_time; None before any /clock)."""
+        clock = self.get_clock()
+        if clock.ros_time_is_active:
+            now = int(clock.now().nanoseconds)
+            return now or None
+        return time.time_ns()
+
+    def _stamp_refusal(self, msg: PointStamped) -> tuple[str, str] | None:
+        st = msg.header.stamp
+        if st.nanosec >= 1_000_000_000 or st.sec < 0:
+            return 'invalid_stamp', f'stamp sec={st.sec} nanosec={st.nanosec} (nanosec < 1e9)'
+        stamp = st.sec * 1_000_000_000 + st.nanosec
+        if not self._max_age_ns:
+            return None
+        if stamp == 0:
+            if self._unstamped:
+                return None
+            return 'stale', 'zero stamp (guard.accept_unstamped is false)'
+        now = self._now_ns()
+        if now is None:
+            return 'no_clock', 'use_sim_time and no /clock yet: the request cannot be dated'
+        age = now - stamp
+        limit = f'guard.max_request_age {self._max_age_ns * 1e-9:g} s'
+        if age > self._max_age_ns:
+            return 'stale', f'stamp {stamp} ns is {age * 1e-9:.3f} s old ({limit})'
+        if -age > self._max_age_ns:
+            return 'future', f'stamp {stamp} ns is {-age * 1e-9:.3f} s ahead ({limit})'
+        return None
 
     def _on_request(self, msg: PointStamped) -> None:
+        refusal = self._stamp_refusal(msg)
+        if refusal is not None:
+            reason, detail = refusal
+            self.diagnostics.refuse(reason, detail)
+            self.get_logger().warning(f'request refused: {reason}: {detail}',
+                                      throttle_duration_sec=1.0)
+            st = msg.header.stamp
+            self._rejected.publish(diag.status(
+                'workspace_guard', self.diagnostics.hardware_id, diag.WARN, reason,
+                {'frame_id': msg.header.frame_id, 'stamp_sec': int(st.sec),
+                 'stamp_nanosec': int(st.nanosec),
+                 'max_request_age': self._max_age_ns * 1e-9}))
+            return
         decision = self.guard.decide(point_from_msg(msg), msg.header.frame_id)
         if decision.accepted:
             self._accepted.publish(msg)
@@ -101,10 +191,17 @@ class WorkspaceGuardNode(Node):
 
     def _status(self) -> tuple[int, str, dict[str, Any]]:
         lim = self.guard.limits
-        return diag.OK, 'ok', {'targets_accepted': self.diagnostics.count,
-                               'sigma_max': lim.sigma_max,
-                               'max_cone_angle': lim.max_cone_angle,
-                               'frame_margin': lim.frame_margin}
+        level, message = diag.OK, 'ok'
+        if self.requests.lost:
+            level, message = diag.WARN, f'{self.requests.lost} request(s) dropped'
+        values = {'targets_accepted': self.diagnostics.count,
+                  'requests_dropped': self.requests.lost,
+                  'sigma_max': lim.sigma_max,
+                  'max_cone_angle': lim.max_cone_angle,
+                  'frame_margin': lim.frame_margin,
+                  'max_request_age': self._max_age_ns * 1e-9}
+        values.update(self.params.diagnostic_values())
+        return level, message, values
 
 
 def main(args: Sequence[str] | None = None) -> int:
