@@ -17,6 +17,21 @@ recorder loses at most that much. ``close()`` (called by ``destroy_node``, and b
 ``main`` on SIGINT/SIGTERM) writes the index, the summary and the ``rosbag2``
 metadata record.
 
+Loss: every message a publisher sent that never reached the recorder (its queue
+overflowed, the publisher's KEEP_LAST history overwrote it before it was acknowledged,
+the recorder was stopped) shows as a jump in that publisher's sequence numbers
+(:mod:`cmm_ros.nodes._sequence`). ``close()`` writes them in the ``cmm_ros.recording``
+metadata record (``complete: false``, per topic ``lost``), and ``session_recorder``
+prints them on stdout and exits 1 ("partial"). Bound: a recorder that stops taking
+messages for longer than ``depth / rate`` (default depth 1000 = what the stack's
+publishers keep, ``qos.depth``: 1 s at 1 kHz) loses messages, all of them counted.
+
+Output file: never written through a symbolic link. Without ``overwrite`` an existing
+path (a symlink, dangling or not, included) is refused; with ``overwrite`` a regular
+file or a symlink is unlinked (the link, never its target) and a new file is created
+exclusively (``O_CREAT | O_EXCL``, which does not follow symlinks); anything else
+(device, FIFO, directory) is refused.
+
 Topic types: the stack's topics have known types; other topics may be given as
 ``name:pkg/msg/Type``, or are subscribed once the graph shows their type.
 """
@@ -25,6 +40,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import stat
 import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -32,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
+from rclpy.exceptions import InvalidTopicNameException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -39,6 +57,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..bag.qos import profile_to_dict
 from ..bag.schemas import normalize_type
 from ..bag.writer import BagWriteError, BagWriter
+from ._qos import DEFAULT_DEPTH
+from ._sequence import SequenceGaps, publisher_gids
 
 __all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics']
 
@@ -99,7 +119,8 @@ class SessionRecorder(Node):
     session_config : mapping, optional
         Embedded as the ``cmm_ros.session`` metadata record.
     depth : int
-        Subscription queue depth (default 5000: 5 s at 1 kHz).
+        Subscription queue depth (default 1000 = ``qos.depth`` of the stack's publishers:
+        a deeper queue does not help once the publisher's history is the bound).
     flush_period : float, s
         Chunk flush period (bounds the loss of a killed recorder).
     compression : {'zstd', 'lz4', 'none'}
@@ -113,7 +134,7 @@ class SessionRecorder(Node):
 
     def __init__(self, path: str | Path, topics: Iterable[str] | Mapping[str, str | None]
                  | None = None, session_config: Mapping[str, Any] | None = None, *,
-                 depth: int = 5000, flush_period: float = 0.5, overwrite: bool = False,
+                 depth: int = DEFAULT_DEPTH, flush_period: float = 0.5, overwrite: bool = False,
                  compression: str = 'zstd', node_name: str = 'session_recorder',
                  **kwargs: Any):
         super().__init__(node_name, **kwargs)
@@ -127,18 +148,25 @@ class SessionRecorder(Node):
         if not isinstance(depth, int) or depth < 1:
             raise ValueError(f'depth must be an integer >= 1, got {depth!r}')
         self._depth = depth
-        self.writer = BagWriter(path, overwrite=overwrite, session_config=session_config,
+        # names and types checked before the file exists (no empty bag left behind)
+        resolved = {self._resolve(name): t for name, t in wanted.items()}
+        for type_name in resolved.values():
+            if type_name is not None:
+                message_class(type_name)
+        _prepare_output(Path(path), overwrite)
+        self.writer = BagWriter(path, overwrite=False, session_config=session_config,
                                 flush_period=flush_period, compression=compression)
         self.path = self.writer.path
         self._subs: dict[str, Any] = {}
         self._types: dict[str, str] = {}
         self._pending: set[str] = set()
+        #: Loss per fully qualified topic, from the publishers' sequence numbers.
+        self.gaps: dict[str, SequenceGaps] = {}
         self._closed = False
         self._drain_ok = True
         #: Why recording stopped early (disk full, I/O error), else None.
         self.error: str | None = None
-        for name, type_name in wanted.items():
-            full = self.resolve_topic_name(name)
+        for full, type_name in resolved.items():
             if type_name is None:
                 self._pending.add(full)
             else:
@@ -148,10 +176,19 @@ class SessionRecorder(Node):
             f'recording {len(wanted)} topic(s) to {self.path}: {sorted(self._types)}'
             + (f', waiting for the type of {sorted(self._pending)}' if self._pending else ''))
 
+    def _resolve(self, name: str) -> str:
+        from rclpy._rclpy_pybind11 import RCLError
+        try:
+            return self.resolve_topic_name(name)
+        except (RCLError, InvalidTopicNameException) as exc:
+            detail = str(exc).split(', at ')[0].removeprefix('failed to resolve name: ')
+            raise ValueError(f'invalid topic name {name!r}: {detail}') from None
+
     # ------------------------------------------------------------------ graph
     def _subscribe(self, topic: str, type_name: str) -> None:
         cls = message_class(type_name)
         self._types[topic] = normalize_type(type_name)
+        self.gaps[topic] = SequenceGaps(publisher_gids(self, topic))
 
         def callback(data: bytes, info: Any, topic: str = topic) -> None:
             self._on_message(topic, data, info)
@@ -223,6 +260,12 @@ class SessionRecorder(Node):
             thash = next((str(i.topic_type_hash) for i in infos
                           if str(i.topic_type_hash).startswith('RIHS01_')), None)
             self.writer.add_topic(topic, self._types[topic], qos, thash)
+            deeper = [i.qos_profile.depth for i in infos if i.qos_profile.depth > self._depth]
+            if deeper:
+                self.get_logger().warning(
+                    f'{topic}: a publisher keeps {max(deeper)} messages, this recorder\'s '
+                    f'queue {self._depth}: a stall loses from {self._depth} on (counted)')
+        self.gaps[topic].update(info)
         now = time.time_ns()
         recv = info.get('received_timestamp') if isinstance(info, dict) else None
         src = info.get('source_timestamp') if isinstance(info, dict) else None
@@ -241,14 +284,30 @@ class SessionRecorder(Node):
         out.update(self.writer.counts)
         return out
 
+    @property
+    def lost(self) -> dict[str, int]:
+        """Messages lost per topic (publisher sequence gaps); only topics with a loss."""
+        return {t: g.lost for t, g in self.gaps.items() if g.lost}
+
+    def loss_record(self) -> dict[str, str]:
+        """The ``cmm_ros.recording`` metadata record (MCAP metadata is str -> str)."""
+        import yaml
+        lost = self.lost
+        per_topic = {t: g.summary() for t, g in self.gaps.items() if g.received}
+        return {'format': 'cmm_ros.recording/1', 'complete': 'false' if lost else 'true',
+                'lost_total': str(sum(lost.values())),
+                'yaml': yaml.safe_dump(per_topic, sort_keys=True)}
+
     def close(self) -> dict[str, int]:
-        """Finish the file (index, summary, rosbag2 record); returns the counts."""
+        """Finish the file (index, summary, rosbag2 and loss records); returns the counts."""
         if not self._closed:
             self._closed = True
             for sub in self._subs.values():
                 self.destroy_subscription(sub)
             self._subs.clear()
             try:
+                # the writer (cmm_ros/bag) has no public call for extra records yet
+                self.writer._writer.add_metadata('cmm_ros.recording', self.loss_record())
                 self.writer.close()
             except OSError as exc:
                 self._closed = False
@@ -257,11 +316,36 @@ class SessionRecorder(Node):
             total = sum(self.writer.counts.values())
             self.get_logger().info(f'closed {self.path}: {total} messages '
                                    f'{self.writer.counts}')
+            if self.lost:
+                self.get_logger().error(f'{self.path} is partial: lost {self.lost}')
         return self.counts
 
     def destroy_node(self) -> None:
         self.close()
         super().destroy_node()
+
+
+def _prepare_output(path: Path, overwrite: bool) -> None:
+    """Refuse or clear the output path so that it is created exclusively, never through a link."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    except OSError as exc:   # e.g. a path component is a regular file
+        raise BagWriteError(f'cannot create {path}: {exc.strerror or exc}') from None
+    link = stat.S_ISLNK(st.st_mode)
+    if not overwrite:
+        if link:
+            raise BagWriteError(f'{path} is a symbolic link; refusing to write through it '
+                                '(give another path, or --overwrite to replace the link)')
+        raise FileExistsError(f'{path} exists; refusing to overwrite it '
+                              '(pass overwrite=True / --overwrite)')
+    if not (link or stat.S_ISREG(st.st_mode)):
+        raise BagWriteError(f'{path} is not a regular file; refusing to overwrite it')
+    try:
+        os.unlink(path)   # the link itself, never its target
+    except OSError as exc:
+        raise BagWriteError(f'cannot replace {path}: {exc.strerror or exc}') from None
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -276,7 +360,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help='ROS 2 parameters file to embed as the session configuration')
     p.add_argument('--flush-period', type=float, default=0.5, metavar='S',
                    help='close the open chunk at least this often (default 0.5 s)')
-    p.add_argument('--depth', type=int, default=5000, help='subscription queue depth')
+    p.add_argument('--depth', type=int, default=DEFAULT_DEPTH,
+                   help=f'subscription queue depth (default {DEFAULT_DEPTH}, what the stack\'s '
+                        'publishers keep)')
     p.add_argument('--compression', choices=('zstd', 'lz4', 'none'), default='zstd',
                    help='chunk compression (default zstd; lz4 for the batched high-rate mode)')
     return p
@@ -313,8 +399,12 @@ def main(args: Sequence[str] | None = None) -> int:
         executor.add_node(node)
         while rclpy.ok() and node.error is None:  # a write error ends the recording
             executor.spin_once(timeout_sec=0.1)
-    except (FileExistsError, BagWriteError, ValueError) as exc:
+    except (FileExistsError, BagWriteError, ValueError, OSError) as exc:
         print(f'session_recorder: error: {exc}', file=sys.stderr)
+        return 2
+    except InvalidTopicNameException as exc:
+        print(f'session_recorder: error: invalid topic name: {str(exc).splitlines()[0]}',
+              file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -324,6 +414,14 @@ def main(args: Sequence[str] | None = None) -> int:
             if node.error is not None:
                 print(f'session_recorder: error: {node.error}', file=sys.stderr)
                 status = 1
+            lost = node.lost
+            if lost:
+                status = 1
+                print(f'session_recorder: lost {sum(lost.values())} message(s) (publisher '
+                      'sequence gaps): ' + ', '.join(f'{t} {n}' for t, n in lost.items()))
+            else:
+                print('session_recorder: lost 0 messages (publisher sequence numbers '
+                      'contiguous)')
             print(f'session_recorder: {"wrote" if status == 0 else "partial"} {node.path}: '
                   + ', '.join(f'{t} {n}' for t, n in counts.items()), file=sys.stderr)
             node.destroy_node()
