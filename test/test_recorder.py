@@ -111,7 +111,7 @@ def test_records_every_stack_topic_readable_by_rosbags_and_mcap(ros_context, tmp
         assert '=' * 80 + '\nMSG: std_msgs/Header\n' in js_schema
         assert '=' * 80 + '\nMSG: builtin_interfaces/Time\n' in js_schema
         names = [m.name for m in reader.iter_metadata()]
-        assert names == ['cmm_ros.session', 'rosbag2']
+        assert names == ['cmm_ros.session', 'cmm_ros.recording', 'rosbag2']
         for _, _ch, msg in reader.iter_messages(topics=['/joint_states']):
             assert 0 < msg.publish_time <= msg.log_time < msg.publish_time + 10**9
     info = bag_info(path)
