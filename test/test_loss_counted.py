@@ -123,3 +123,94 @@ def test_sigstop_of_kinematics_loss_counted_exactly(probe, tmp_path) -> None:
     assert grid_missing > 500
     assert status['rejected_total'] == '0'
     assert counted + rec_lost == grid_missing
+
+
+def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) -> None:
+    from _faults import diag_values, statuses
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from geometry_msgs.msg import PointStamped
+
+    from cmm_ros.nodes._qos import command_qos, diagnostics_qos
+    node, spin = probe
+    # no stamp check here: every request that reaches the guard is accepted
+    guard = node_proc('workspace_guard_node', tmp_path, '-p', 'guard.max_request_age:=0.0')
+    accepted: list = []
+    diags: list = []
+    node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10000)
+    rejected: list = []
+    node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10000)
+    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, diagnostics_qos())
+    pub = node.create_publisher(PointStamped, 'target/request', command_qos())  # keeps 100
+
+    def request(y: float = 0.01) -> None:
+        m = PointStamped()
+        m.header.frame_id = 'cmm_frame'
+        m.header.stamp = node.get_clock().now().to_msg()
+        m.point.x, m.point.y, m.point.z = 0.0, y, 0.4
+        pub.publish(m)
+    try:
+        wait_for(lambda: pub.get_subscription_count() >= 1
+                 and node.count_publishers('target/accepted') >= 1
+                 and node.count_publishers('target/rejected') >= 1, 30.0, spin, 'guard')
+        request()                 # matched: a reliable request is delivered
+        wait_for(lambda: accepted, 30.0, spin, 'first verdict')
+        before = len(accepted)
+        guard.popen.send_signal(signal.SIGSTOP)
+        sent = 0
+        start = time.monotonic()
+        while time.monotonic() - start < STOP_S:      # 100 Hz for 3 s while it is stopped
+            if sent < (time.monotonic() - start) * 100:
+                request()
+                sent += 1
+            spin()
+        request(0.011)            # the last one, marked: it is always in the history
+        sent += 1
+        guard.popen.send_signal(signal.SIGCONT)
+        wait_for(lambda: accepted and accepted[-1].point.y == 0.011, 30.0, spin,
+                 'the last request answered')
+        answered = len(accepted) - before
+        n_diag = len(diags)
+        wait_for(lambda: statuses(diags[n_diag:], 'workspace_guard_node'), 10.0, spin,
+                 'a status after the backlog')
+    finally:
+        guard.popen.send_signal(signal.SIGCONT)
+        guard.stop()
+    status = diag_values(statuses(diags[n_diag:], 'workspace_guard_node')[-1])
+    counted = int(status['requests_dropped'])
+    print(f'guard SIGSTOP {STOP_S} s: {sent} requests sent during the stop, {answered} '
+          f'answered, counted dropped {counted}')
+    assert not rejected and answered < sent
+    assert counted == sent - answered
+
+
+def test_sigstop_of_the_driver_skipped_samples_counted_exactly(probe, tmp_path) -> None:
+    node, spin = probe
+    bag = tmp_path / 'drv.mcap'
+    rec = recorder_proc(bag, tmp_path, ['joint_states', '/diagnostics'])
+    sim = None
+    try:
+        wait_for(lambda: node.count_subscribers('joint_states') >= 1, 30.0, spin, 'recorder')
+        sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
+                        '-p', 'simulator.true_geometry:=nominal')
+        wait_for(lambda: bag.exists() and bag.stat().st_size > 20_000, 30.0, spin,
+                 'recording under way')
+        sim.popen.send_signal(signal.SIGSTOP)
+        _sleep(spin, STOP_S)
+        sim.popen.send_signal(signal.SIGCONT)
+        _sleep(spin, 3.0)            # two driver statuses after the gap
+        sim.stop()
+        wait_file_quiet(bag, 1.0, 30.0)
+    finally:
+        if sim is not None:
+            sim.popen.send_signal(signal.SIGCONT)
+            sim.stop()
+        rec.stop()
+    out = rec.output()
+    js = read_joint_states(bag)
+    missing, largest = grid_gaps(js.stamp_ns, PERIOD_NS)
+    skipped = int(bag_diagnostics(bag, 'interferometer_node')[-1][1]['samples_skipped'])
+    rec_line = re.search(r'lost \d+ message', out)
+    print(f'driver SIGSTOP {STOP_S} s: missing on the grid {missing} (largest gap {largest}), '
+          f'driver samples_skipped {skipped}; recorder: {rec_line and rec_line.group(0)}')
+    assert 'lost 0 messages' in out
+    assert missing > 500 and missing == skipped

@@ -141,13 +141,10 @@ def test_guard_counts_requests_it_dropped(ros_context, harness) -> None:
         if len(acc) != last['n']:
             last['n'], last['t'] = len(acc), time.monotonic()
         return time.monotonic() - last['t'] > 1.0
-    # the numbering is visible only on requests taken from a backlog (the executor's own
-    # take has no message info): a first burst makes the guard learn the sender's numbers
-    for _ in range(300):
-        pub.publish(_target(GOOD))
-    wait_for(settled, 30.0, h.spin, 'first burst answered')
+    pub.publish(_target(GOOD))
+    wait_for(lambda: len(acc) == 1, 5.0, h.spin, 'first verdict')
     before, lost_before = len(acc), guard.requests.lost
-    assert guard.requests.streams == 1
+    assert guard.requests.streams == 1 and lost_before == 0
     burst = 3000
     for _ in range(burst):                    # no spinning: the guard's queue keeps 100
         pub.publish(_target(GOOD))

@@ -19,7 +19,9 @@ Before them, the request's stamp (docs/nodes.md, "Request stamps"):
 
 Requests lost before the guard saw them (its queue overflowed, the sender's history
 overwrote them, the guard was stopped) are counted from the publishers' sequence
-numbers (``requests_dropped`` on ``/diagnostics``, :mod:`._sequence`).
+numbers (``requests_dropped`` on ``/diagnostics``, :mod:`._sequence`): the guard
+polls ``target/request`` itself every ``POLL_PERIOD`` (5 ms) and takes each request
+with its message info, whatever executor spins it.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from ..core.config import CmmConfig
@@ -44,6 +47,25 @@ from ._sequence import SequenceGaps, publisher_gids
 __all__ = ['WorkspaceGuardNode', 'main', 'node_specs']
 
 NAME = 'workspace_guard_node'
+
+#: Period of the poll of ``target/request``, s (the added latency of a verdict, at most).
+POLL_PERIOD = 0.005
+
+
+def _polled_subscription(node: Node, msg_type: Any, topic: str, qos: Any) -> Any:
+    """A subscription the node's executor does not take from: its owner polls it.
+
+    rclpy's executors take a message without its message info unless the callback asks
+    for it, and the EventsExecutor (the executables' default) cannot pass it at all; the
+    guard needs every request's ``publication_sequence_number`` to count the dropped
+    ones, so it takes them itself (rclpy's own subscription handle, not registered
+    with the node: no executor sees it).
+    """
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.type_support import check_is_valid_msg_type
+    check_is_valid_msg_type(msg_type)
+    with node.handle:
+        return _rclpy.Subscription(node.handle, msg_type, topic, qos.get_c_qos_profile())
 
 
 def node_specs() -> list[ParamSpec]:
@@ -95,39 +117,36 @@ class WorkspaceGuardNode(Node):
                                                command_qos())
         self.diagnostics = diag.Diagnostics(self, self.params.values['hardware_id'],
                                             self._status)
-        self.requests = SequenceGaps(publisher_gids(self, self.resolve_topic_name(
-            'target/request')))
-        self._drain_ok = True
-        self._sub = self.create_subscription(PointStamped, 'target/request', self._on_taken,
-                                             command_qos())
+        topic = self.resolve_topic_name('target/request')
+        self.requests = SequenceGaps(publisher_gids(self, topic))
+        self._requests = _polled_subscription(self, PointStamped, topic, command_qos())
+        # steady clock: also polls under use_sim_time before any /clock
+        self._poll = self.create_timer(POLL_PERIOD, self._poll_requests,
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _configure(self, params: NodeParameters) -> None:
         self.guard = WorkspaceGuard(params.config, _limits(params.values))
         self._max_age_ns = int(float(params.values['guard.max_request_age']) * 1e9)
         self._unstamped = bool(params.values['guard.accept_unstamped'])
 
-    def _on_taken(self, msg: PointStamped) -> None:
-        """Executor callback (no message info), then what is queued, with its info.
-
-        Taking the queued requests directly gives their sequence numbers on any executor
-        (the EventsExecutor cannot pass message info to a callback); a loss can only
-        happen with a backlog, which is where the numbers are read.
-        """
-        self.requests.update(None)
-        self._on_request(msg)
-        sub = self._sub
-        if not self._drain_ok:
+    def _poll_requests(self) -> None:
+        """Take every queued request with its message info (sequence number), judge it."""
+        handle = self._requests
+        if handle is None:
             return
-        try:
-            for _ in range(1000):
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, False)
-                if taken is None:
-                    return
-                self.requests.update(taken[1])
-                self._on_request(taken[0])
-        except (AttributeError, TypeError, IndexError):  # other rclpy internals
-            self._drain_ok = False
+        for _ in range(100_000):
+            with handle:
+                taken = handle.take_message(PointStamped, False)
+            if taken is None:
+                return
+            self.requests.update(taken[1])
+            self._on_request(taken[0])
+
+    def destroy_node(self) -> None:
+        if self._requests is not None:
+            self._requests.destroy_when_not_in_use()
+            self._requests = None
+        super().destroy_node()
 
     def _now_ns(self) -> int | None:
         """The node's ROS time (wall time unless use_sim_time; None before any /clock)."""
