@@ -59,3 +59,17 @@ def test_unsupported_numbers() -> None:
     assert sequence_number({'publication_sequence_number': 0}) is None
     assert sequence_number(None) is None
     assert sequence_number(_info(3)) == 3
+
+
+def test_four_publishers_with_close_numbers_no_false_loss() -> None:
+    """/diagnostics: every node publishes about once a second, numbers close together;
+    all four are in the graph before the first message arrives."""
+    gids = {b'a', b'b', b'c', b'd'}
+    g = SequenceGaps(lambda: gids)
+    starts = {b'a': 140, b'b': 146, b'c': 146, b'd': 3}
+    for i in range(300):
+        for s0 in starts.values():
+            g.update(_info(s0 + i))
+    assert g.lost == 0 and g.streams == 4
+    g.update(_info(146 + 300 + 7))       # b or c lost 7
+    assert g.lost == 7

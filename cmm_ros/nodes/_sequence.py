@@ -78,9 +78,9 @@ class SequenceGaps:
                  max_streams: int = 32):
         self._publishers = publishers
         self._max = int(max_streams)
-        self._last: dict[int, int] = {}     # stream id -> last number
-        self._next: dict[int, int] = {}     # expected number -> stream id
-        self._used: dict[int, int] = {}     # stream id -> update counter (recency)
+        self._last: dict[int, int] = {}          # stream id -> last number
+        self._next: dict[int, list[int]] = {}    # expected number -> stream ids
+        self._used: dict[int, int] = {}          # stream id -> update counter (recency)
         self._ids = 0
         self._tick = 0
         self._known: set[Any] = set()
@@ -109,14 +109,14 @@ class SequenceGaps:
         """Account one message with publication sequence number ``seq`` (>= 1)."""
         self.received += 1
         self._tick += 1
-        sid = self._next.pop(seq, None)
+        sid = self._take_next(seq)
         if sid is not None:                 # the common case: n + 1 of a known stream
             self._set(sid, seq)
             return 0
         # messages received without a number (taken by an executor that does not hand
         # out the message info) fill the places just before this one
         for k in range(1, min(self._pending, 64) + 1):
-            sid = self._next.pop(seq - k, None)
+            sid = self._take_next(seq - k)
             if sid is not None:
                 self._pending -= k
                 self._set(sid, seq)
@@ -129,7 +129,9 @@ class SequenceGaps:
                 gids = set(self._known)
             fresh = gids - self._known
             self._known = gids
-            if fresh and not first:         # a new publisher: its first number is no loss
+            # a publisher not seen before, or more publishers than streams: a new stream
+            # (its first number is no loss: what it sent before matching was not for us)
+            if not first and (fresh or len(self._last) < len(gids)):
                 self._new(seq, keep=max(len(gids), 1))
                 return 0
         if first:
@@ -142,16 +144,32 @@ class SequenceGaps:
         last, sid = max(below)
         missing = max(0, seq - last - 1 - self._pending)
         self._pending = 0
-        del self._next[last + 1]
+        self._drop_next(last + 1, sid)
         self._set(sid, seq)
         self.lost += missing
         self.gaps += 1
         self.largest = max(self.largest, missing)
         return missing
 
+    def _take_next(self, seq: int) -> int | None:
+        sids = self._next.get(seq)
+        if not sids:
+            return None
+        sid = sids.pop()
+        if not sids:
+            del self._next[seq]
+        return sid
+
+    def _drop_next(self, seq: int, sid: int) -> None:
+        sids = self._next.get(seq)
+        if sids and sid in sids:
+            sids.remove(sid)
+            if not sids:
+                del self._next[seq]
+
     def _set(self, sid: int, seq: int) -> None:
         self._last[sid] = seq
-        self._next[seq + 1] = sid
+        self._next.setdefault(seq + 1, []).append(sid)
         self._used[sid] = self._tick
 
     def _new(self, seq: int, keep: int) -> None:
@@ -161,7 +179,7 @@ class SequenceGaps:
         keep = max(1, min(keep, self._max))
         while len(self._last) > keep:       # forget the least recently continued stream
             old = min((u, s) for s, u in self._used.items() if s != self._ids)[1]
-            self._next.pop(self._last.pop(old) + 1, None)
+            self._drop_next(self._last.pop(old) + 1, old)
             del self._used[old]
 
     def summary(self) -> dict[str, int]:
