@@ -281,3 +281,47 @@ def test_recorder_bad_output_or_topic_one_line_exit_2(tmp_path, args, message) -
     assert err[0].startswith('session_recorder: error: ')
     assert not (tmp_path / 'x.mcap').exists() and not (tmp_path / 'y.mcap').exists()
     assert not (tmp_path / 'nowhere.mcap').exists()
+
+
+def _set_remote(node, spin, target: str, params: list) -> object:
+    from rcl_interfaces.srv import SetParametersAtomically
+    cli = node.create_client(SetParametersAtomically, f'/{target}/set_parameters_atomically')
+    wait_for(cli.service_is_ready, 30.0, spin, f'{target} parameter service')
+    fut = cli.call_async(SetParametersAtomically.Request(
+        parameters=[Parameter(n, value=v).to_parameter_msg() for n, v in params]))
+    wait_for(fut.done, 10.0, spin, 'parameter service answer')
+    node.destroy_client(cli)
+    return fut.result().result
+
+
+@pytest.mark.multiprocess
+def test_executable_refuses_remote_widening_and_logs_allowed_changes(probe, tmp_path) -> None:
+    """The attack of issue 13 through the real guard's parameter service, from another
+    process: refused by default; allowed at start, the change is logged old -> new."""
+    from _faults import node_proc
+    node, spin = probe
+    locked = node_proc('workspace_guard_node', tmp_path)
+    live = node_proc('workspace_guard_node', tmp_path, '-r', '__node:=live_guard',
+                     '-p', 'allow_live_changes:=true', tag='live_guard')
+    widen = [('geometry.l_max', 10.0), ('guard.sigma_max', 1.0)]
+    try:
+        res = _set_remote(node, spin, 'workspace_guard_node', widen)
+        assert not res.successful and 'locked' in res.reason
+        rejected: list = []
+        node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
+        pub = node.create_publisher(PointStamped, 'target/request', 10)
+        wait_for(lambda: pub.get_subscription_count() >= 2
+                 and node.count_publishers('target/rejected') >= 2, 30.0, spin, 'guards')
+        pub.publish(_target((0.0, 0.0, 5.0), stamp_ns=time.time_ns()))
+        wait_for(lambda: len(rejected) >= 1, 10.0, spin, 'a verdict')
+        res = _set_remote(node, spin, 'live_guard', widen)
+        assert res.successful
+    finally:
+        locked.stop()
+        live.stop()
+    assert 'refused live change of geometry.l_max is locked' in locked.output()
+    out = live.output()
+    assert 'parameter geometry.l_max: 0.55 -> 10.0' in out
+    assert 'parameter guard.sigma_max: 1e-06 -> 1.0' in out
+    # the locked guard refused z = 5 m; the live one (before its change) did too
+    assert {r.message for r in rejected} == {'unreachable'}
