@@ -226,7 +226,7 @@ class InterferometerNode(Node):
                                 if math.isfinite(v))
             where = f'frame {msg.header.frame_id!r}' if decision.reason == 'wrong_frame' \
                 else numbers
-            self._refuse_target(decision.reason, f'target {where} not moved to')
+            self._refuse_target(decision.reason, f'not moving to the target ({where})')
             return
         try:
             self.machine.set_target(point, self._now_s())
