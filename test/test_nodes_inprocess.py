@@ -19,6 +19,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.errormodel import output_covariance  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
+from cmm_ros.core.task import total_parameter_covariance  # noqa: E402
 from cmm_ros.nodes._messages import covariance_from_pose, joint_state  # noqa: E402
 from cmm_ros.nodes.interferometer_node import InterferometerNode  # noqa: E402
 from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
@@ -102,7 +103,9 @@ def test_kinematics_known_point_and_refusals(ros_context, harness_factory) -> No
     np.testing.assert_allclose(got, target, atol=1e-9)
     assert (pose.header.stamp.sec, pose.header.stamp.nanosec) == (1, 123)
     assert pose.header.frame_id == 'cmm_frame' and points[0].header.frame_id == 'cmm_frame'
-    expect = output_covariance(target, cfg.geometry, cfg.parameter_covariance)
+    # total of one sample: systematic plus the default 1 nm reading noise (random)
+    expect = output_covariance(target, cfg.geometry,
+                               total_parameter_covariance(cfg.parameter_covariance, 1e-9))
     np.testing.assert_allclose(covariance_from_pose(pose), expect, rtol=1e-6, atol=0)
     full = np.asarray(pose.pose.covariance).reshape(6, 6)
     assert np.all(full[3:, :] == 0) and np.all(full[:, 3:] == 0)
@@ -238,3 +241,44 @@ def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_fa
     assert len(sim_points) == 1
     assert (sim_points[0].header.stamp.sec, sim_points[0].header.stamp.nanosec) == (
         divmod(hour_ago + 1000, 10**9))
+
+
+def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness_factory) -> None:
+    from cmm_ros.core.task import random_covariance
+    node = KinematicsNode(context=ros_context,
+                          parameter_overrides=[Parameter('noise_sigma', value=5e-9)])
+    h = harness_factory(node)
+    diags = h.listen(DiagnosticArray, '/diagnostics', 10)
+    poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
+    pub = h.probe.create_publisher(JointState, 'joint_states', 10)
+    assert node.uncertainty_split() == {}          # nothing measured yet
+    cfg = CmmConfig()
+    target = np.array([0.03, -0.02, 0.38])
+    wait_for(lambda: pub.get_subscription_count() > 0, 5.0, h.spin, 'discovery')
+    pub.publish(joint_state(1_000, inverse(target, cfg.geometry), [0, 0, 0]))
+    wait_for(lambda: poses, 5.0, h.spin, 'probe/pose')
+    sys_cov = output_covariance(target, cfg.geometry, cfg.parameter_covariance)
+    rand_cov = random_covariance(target, cfg.geometry, 5e-9)
+    # probe/pose is the total; the two parts add up to it
+    np.testing.assert_allclose(covariance_from_pose(poses[0]), sys_cov + rand_cov, rtol=1e-9,
+                               atol=1e-12 * sys_cov.max())
+    node.diagnostics.publish()
+
+    def split() -> dict[str, float] | None:
+        for arr in diags:
+            kv = {v.key: v.value for v in arr.status[0].values}
+            if 'sigma_random.z' in kv:
+                return {k: float(v) for k, v in kv.items() if k.startswith(('sigma_', 'noise'))}
+        return None
+    wait_for(lambda: split() is not None, 5.0, h.spin, 'diagnostics with the split')
+    kv = split()
+    assert kv is not None and kv['noise_sigma'] == 5e-9
+    for i, axis in enumerate('xyz'):
+        assert kv[f'sigma_systematic.{axis}'] == pytest.approx(math.sqrt(sys_cov[i, i]), rel=1e-9)
+        assert kv[f'sigma_random.{axis}'] == pytest.approx(math.sqrt(rand_cov[i, i]), rel=1e-9)
+    assert 1e-9 < kv['sigma_random.principal'] < 1e-8 < 1e-7 < kv['sigma_systematic.principal']
+    # a live change of the noise changes the random part only
+    node.set_parameters([Parameter('noise_sigma', value=1e-8)])
+    got = node.uncertainty_split()
+    assert got['sigma_random.x'] == pytest.approx(2 * kv['sigma_random.x'], rel=1e-9)
+    assert got['sigma_systematic.x'] == pytest.approx(kv['sigma_systematic.x'], rel=1e-12)

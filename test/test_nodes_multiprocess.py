@@ -20,6 +20,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from cmm_ros.core.config import load_config  # noqa: E402
 from cmm_ros.core.errormodel import output_covariance  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
+from cmm_ros.core.task import total_parameter_covariance  # noqa: E402
 from cmm_ros.nodes._messages import covariance_from_pose, joint_state  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiprocess]
@@ -69,7 +70,9 @@ def test_kinematics_process_known_point(probe) -> None:
     got = np.array([pose.pose.pose.position.x, pose.pose.pose.position.y,
                     pose.pose.pose.position.z])
     np.testing.assert_allclose(got, target, atol=1e-9, rtol=0)
-    expect = output_covariance(target, cfg.geometry, cfg.parameter_covariance)
+    # total of one sample: systematic plus the default 1 nm reading noise (random)
+    expect = output_covariance(target, cfg.geometry,
+                               total_parameter_covariance(cfg.parameter_covariance, 1e-9))
     np.testing.assert_allclose(covariance_from_pose(pose), expect, rtol=1e-9, atol=0)
     assert pose.header.frame_id == 'cmm_frame'
 

@@ -1,10 +1,17 @@
 """``kinematics_node``: leg readings -> probe position with its 15-parameter covariance.
 
 Subscribes ``joint_states``; publishes ``probe/point`` (PointStamped) and
-``probe/pose`` (PoseWithCovarianceStamped: 3x3 position covariance
-J Lambda_p J^T in the top-left block, identity orientation with a zero orientation
-block, see docs/nodes.md) in ``frame_id`` (``cmm_frame``), stamped with the
-measurement's stamp.
+``probe/pose`` (PoseWithCovarianceStamped: 3x3 position covariance in the top-left
+block, identity orientation with a zero orientation block, see docs/nodes.md) in
+``frame_id`` (``cmm_frame``), stamped with the measurement's stamp.
+
+The published covariance is the **total** of one sample: the systematic (geometric)
+part J Lambda_p J^T, the same for every sample and correlated between points, plus the
+random interferometer part J_l diag(noise_sigma^2) J_l^T (parameter ``noise_sigma``),
+independent per sample; both are added in parameter space (the noise on the leg
+slots), so the per-message cost is unchanged. ``/diagnostics`` states the two parts
+separately at the last accepted point (``sigma_systematic.*``, ``sigma_random.*``):
+averaging n samples reduces only the random one (docs/uncertainty.md).
 
 Refused samples (never published, counted by reason on ``/diagnostics``):
 ``wrong_names``, ``wrong_length``, ``non_finite``, ``stamp_backwards`` (stamp earlier
@@ -37,7 +44,8 @@ from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState, PointCloud2
 
-from ..core.errormodel import STATUS_NAMES, KinematicsModel
+from ..core.errormodel import STATUS_NAMES, KinematicsModel, output_covariance, principal_sigma
+from ..core.task import random_covariance, total_parameter_covariance
 from . import _diagnostics as diag
 from ._batch import PROBE_FIELDS, BlockError, block_message, new_block, unpack_legs
 from ._messages import (
@@ -81,6 +89,9 @@ def node_specs() -> list[ParamSpec]:
                   'stamps are processed; a live machine sets e.g. 1.0', 's', 0.0, 3600.0),
         ParamSpec('hardware_id', 'cmm-kinematics', 'hardware_id in /diagnostics',
                   read_only=True),
+        ParamSpec('noise_sigma', 1e-9, 'interferometer noise per reading (1 sigma, random, '
+                  'independent per sample); its part J_l diag(noise_sigma^2) J_l^T is added to '
+                  'the systematic J Lambda_p J^T on probe/pose', 'm', 0.0, 1e-6),
     ]
 
 
@@ -105,6 +116,7 @@ class KinematicsNode(Node):
         bqos = data_qos(v['qos.block_depth'])
         self._pub_block = self.create_publisher(PointCloud2, 'probe/points_block', bqos)
         self._last_stamp = -1
+        self._last_point: tuple[float, float, float] | None = None
         self._encoder = ProbeEncoder(self.frame_id)
         self._last_block_stamp = -1
         self.blocks = 0
@@ -117,7 +129,10 @@ class KinematicsNode(Node):
 
     def _configure(self, params: NodeParameters) -> None:
         cfg = params.config
-        self.model = KinematicsModel(cfg.geometry, cfg.parameter_covariance,
+        self._lam_sys = cfg.parameter_covariance
+        self.noise_sigma = float(params.values['noise_sigma'])
+        self.model = KinematicsModel(cfg.geometry,
+                                     total_parameter_covariance(self._lam_sys, self.noise_sigma),
                                      float(params.values['range_margin']))
         self.geometry = cfg.geometry
         self._max_age_ns = int(float(params.values['max_sample_age']) * 1e9)
@@ -184,6 +199,7 @@ class KinematicsNode(Node):
             self.diagnostics.refuse(exc.reason, exc.detail)
             return
         self._last_stamp = stamp_ns
+        self._last_point = (x, y, z)
         # serialized publish: the CDR bytes are packed directly (ProbeEncoder), which
         # skips rclpy's Python -> C conversion of two nested messages per sample
         enc = self._encoder
@@ -217,6 +233,10 @@ class KinematicsNode(Node):
         out = block_message(t0, self.frame_id, PROBE_FIELDS, data)
         if n:
             self._last_block_stamp = int(stamps[-1])
+        ok_rows = np.flatnonzero(status == 0)
+        if ok_rows.size:
+            x, y, z = (float(v) for v in block[ok_rows[-1], 1:4])
+            self._last_point = (x, y, z)
         counts = np.bincount(status, minlength=len(STATUS_NAMES))
         ok = int(counts[0])
         self.diagnostics.count += ok
@@ -246,9 +266,36 @@ class KinematicsNode(Node):
         if d.rejected:
             level = diag.WARN
             message = f'{sum(d.rejected.values())} sample(s) refused'
-        return level, message, {'samples_accepted': d.count, 'geometry': self.geometry.name,
-                                'frame_id': self.frame_id, 'blocks': self.blocks,
-                                'block_samples': self.block_samples}
+        values: dict[str, Any] = {'samples_accepted': d.count, 'geometry': self.geometry.name,
+                                  'frame_id': self.frame_id, 'blocks': self.blocks,
+                                  'block_samples': self.block_samples}
+        values.update(self.uncertainty_split())
+        return level, message, values
+
+    def uncertainty_split(self) -> dict[str, float]:
+        """Systematic and random standard uncertainties (m) at the last accepted point.
+
+        ``sigma_systematic.{x,y,z,principal}`` from J Lambda_p J^T (does not average
+        down), ``sigma_random.{x,y,z,principal}`` of one sample from the reading noise
+        (the mean of n samples has 1/sqrt(n) of it), ``noise_sigma``; empty before the
+        first accepted sample. Computed at the diagnostics rate, not per message.
+        """
+        if self._last_point is None:
+            return {}
+        p = np.array(self._last_point)
+        try:
+            sys_cov = output_covariance(p, self.geometry, self._lam_sys)
+            rand_cov = random_covariance(p, self.geometry, self.noise_sigma)
+        except ValueError:  # e.g. the geometry changed live and the point is now singular
+            return {}
+        out: dict[str, float] = {'noise_sigma': self.noise_sigma}
+        for axis, v in zip('xyz', p, strict=True):
+            out[f'last_point.{axis}'] = float(v)
+        for name, cov in (('sigma_systematic', sys_cov), ('sigma_random', rand_cov)):
+            for i, axis in enumerate('xyz'):
+                out[f'{name}.{axis}'] = float(np.sqrt(max(cov[i, i], 0.0)))
+            out[f'{name}.principal'] = float(principal_sigma(cov))
+        return out
 
 
 def main(args: Sequence[str] | None = None) -> int:
