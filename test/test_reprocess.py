@@ -119,3 +119,16 @@ def test_session_layout_nominal_key_is_understood():
     cfg = _perturbed()
     got = recorded_config({'nominal': cfg.to_parameters(), 'simulator_seed': 3})
     assert got.geometry == cfg.geometry and got.tolerances == cfg.tolerances
+
+
+def test_recompute_adds_the_nodes_random_part():
+    from cmm_ros.core.task import random_covariance
+    cfg = CmmConfig()
+    pts = np.array([[0.0, 0.0, 0.4], [0.04, -0.03, 0.36]])
+    from cmm_ros.core.kinematics import inverse
+    legs = inverse(pts, cfg.geometry)
+    without = recompute([1, 2], legs, cfg)
+    with_noise = recompute([1, 2], legs, cfg, noise_sigma=3e-9)
+    np.testing.assert_allclose(with_noise.covariance - without.covariance,
+                               random_covariance(without.point, cfg.geometry, 3e-9),
+                               rtol=1e-6, atol=1e-15 * np.abs(without.covariance).max())

@@ -25,6 +25,7 @@ from ..core.config import CmmConfig, ConfigError, config_from_parameters
 from ..core.errormodel import jacobian, output_covariance
 from ..core.geometry import PARAMETER_NAMES, Geometry
 from ..core.kinematics import forward_masked
+from ..core.task import total_parameter_covariance
 from . import _cdr
 
 __all__ = ['Reprocessed', 'Difference', 'recompute', 'compare_points', 'explain',
@@ -54,7 +55,8 @@ class Reprocessed:
     valid: NDArray[np.bool_]
 
 
-def recompute(stamp_ns: Any, legs: Any, config: CmmConfig) -> Reprocessed:
+def recompute(stamp_ns: Any, legs: Any, config: CmmConfig, noise_sigma: float = 0.0
+              ) -> Reprocessed:
     """Probe points and position covariances for recorded leg readings.
 
     Parameters
@@ -64,6 +66,9 @@ def recompute(stamp_ns: Any, legs: Any, config: CmmConfig) -> Reprocessed:
         Interferometer readings; rows with non-finite or non-positive values are
         marked invalid (not an error: a recording may hold beam interruptions).
     config : CmmConfig
+    noise_sigma : float, m
+        The kinematics node's ``noise_sigma``: its random part is added as the node
+        does (0 = the systematic part only, what nodes before it published).
     """
     legs = np.asarray(legs, dtype=float).reshape(-1, 3)
     stamps = np.asarray(stamp_ns, dtype=np.int64).reshape(-1)
@@ -78,7 +83,8 @@ def recompute(stamp_ns: Any, legs: Any, config: CmmConfig) -> Reprocessed:
         idx = np.flatnonzero(ok)[valid]
         point[idx] = pts[valid]
         if idx.size:
-            cov[idx] = output_covariance(point[idx], config.geometry, config.parameter_covariance)
+            lam = total_parameter_covariance(config.parameter_covariance, noise_sigma)
+            cov[idx] = output_covariance(point[idx], config.geometry, lam)
         ok[np.flatnonzero(ok)[~valid]] = False
     return Reprocessed(stamps, legs, point, cov, ok)
 
@@ -251,7 +257,10 @@ def reprocess_bag(path: str | os.PathLike[str], config: CmmConfig | None = None,
     if joint_topic not in info.topics:
         raise ValueError(f'{path} has no {joint_topic} topic (topics: {sorted(info.topics)})')
     js = read_joint_states(path, joint_topic, recover=recover)
-    result = recompute(js.stamp_ns, js.position, cfg)
+    # the node's reading noise, when the session recorded it (older bags: none)
+    kin = (info.session_config or {}).get('kinematics') or {}
+    noise = float(kin.get('noise_sigma', 0.0)) if isinstance(kin, dict) else 0.0
+    result = recompute(js.stamp_ns, js.position, cfg, noise)
     diff = expl = None
     cov_rel = None
     if point_topic in info.topics:
