@@ -1,0 +1,181 @@
+"""``cmm position-test``: true vs measured positions over the envelope, before/after calibration.
+
+The companion of ``cmm acceptance-test`` (E0, lengths): a grid of points over the
+100 mm envelope measured on the seeded virtual machine, each 3-D position error judged
+against an MPE with the ISO 14253-1 decision rules (the test's own expanded
+uncertainty reduces the conformance zone and enlarges the non-conformance zone).
+"After calibration" is either a parameters file (``--calibrated F.yaml``, e.g. from
+``cmm calibrate --simulate --seed S --out F.yaml``) or, by default, the same simulated
+calibration done in-process through ``cmm_ros.core.calibration``'s public functions
+(same artifact, placements, random streams and seed as ``cmm calibrate --simulate``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.acceptance import (
+    DEFAULT_MPE_POSITION,
+    STREAM_POSITION,
+    PositionTestResult,
+    run_position_test,
+)
+from ..core.artifact import ArtifactError, load_artifact, standard_plate_poses
+from ..core.calibration import (
+    STREAM_PROBING,
+    CalibrationError,
+    identify,
+    simulate_probing,
+    virtual_machine,
+    virtual_setup,
+)
+from ..core.config import CmmConfig, ConfigError, load_config
+from ..core.geometry import Geometry
+from ._common import CliError, add_config_arguments, config_from_args, emit, table
+
+DEFAULT_ARTIFACT = Path(__file__).resolve().parents[2] / 'config' / 'artifacts' / \
+    'ball_plate_5x5_20mm.yaml'
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        'position-test',
+        help='virtual position test over the envelope before/after calibration, ISO 14253-1 '
+             'decision rules',
+        description='True vs measured points on a grid over the work envelope of the seeded '
+                    'virtual machine, before and after calibration; each 3-D error is judged '
+                    'against MPE with the test\'s expanded uncertainty U: pass if <= MPE - U, '
+                    'fail if > MPE + U, otherwise undecided (ISO 14253-1). Exit status 0 only '
+                    'if the judged model passes.')
+    add_config_arguments(p)
+    p.add_argument('--seed', type=int, default=0, help='virtual machine seed (as cmm calibrate)')
+    p.add_argument('--calibrated', type=Path, metavar='FILE.yaml',
+                   help='calibrated parameters file to judge (default: calibrate in-process)')
+    p.add_argument('--no-calibration', action='store_true',
+                   help='only the nominal model (before calibration)')
+    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE',
+                   help='calibration artifact of the in-process calibration')
+    p.add_argument('--grid', type=int, default=5, help='points per axis (default 5: 125)')
+    p.add_argument('--side', type=float, default=0.100, help='envelope side, m (0.1)')
+    p.add_argument('--centre', nargs=3, type=float, default=(0.0, 0.0, 0.400),
+                   metavar=('X', 'Y', 'Z'), help='envelope centre, m')
+    p.add_argument('--repetitions', type=int, default=3)
+    p.add_argument('--samples', type=int, default=100, help='readings averaged per point')
+    p.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
+                   help='interferometer noise per reading, m')
+    p.add_argument('--mpe', type=float, default=DEFAULT_MPE_POSITION * 1e6, metavar='UM',
+                   help='MPE of the 3-D position error, um (default 1.0)')
+    p.add_argument('--reference-u', type=float, default=0.0, metavar='UM',
+                   help='standard uncertainty of the reference positions per axis, um '
+                        '(default 0: the virtual reference is exact)')
+    p.add_argument('--test-k', type=float, default=2.0, metavar='K',
+                   help='coverage factor of the test\'s expanded uncertainty (default 2)')
+    p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
+    p.add_argument('--plot', type=Path, metavar='FILE.png', help='error vectors per z level')
+    p.set_defaults(func=_run)
+
+
+def _calibrate_in_process(cfg: CmmConfig, true: Geometry, args: argparse.Namespace
+                          ) -> Geometry:
+    """``cmm calibrate --simulate --seed S``'s calibration (same streams), its geometry."""
+    try:
+        art = load_artifact(args.artifact)
+    except ArtifactError as exc:
+        raise CliError(str(exc)) from exc
+    poses, centres = virtual_setup(art, standard_plate_poses(), args.seed)
+    data = simulate_probing(art, true, poses, np.random.default_rng([args.seed, STREAM_PROBING]),
+                            true_centres=centres, samples=max(args.samples, 2),
+                            noise_sigma=args.noise,
+                            source=f'simulate seed={args.seed} (pure simulator)')
+    try:
+        return identify(data, art, cfg.geometry).geometry
+    except CalibrationError as exc:
+        raise CliError(str(exc)) from exc
+
+
+def _models(cfg: CmmConfig, true: Geometry, args: argparse.Namespace
+            ) -> list[tuple[str, Geometry]]:
+    models = [('before calibration (nominal)', cfg.geometry)]
+    if args.calibrated is not None:
+        try:
+            cal = load_config(args.calibrated)
+        except ConfigError as exc:
+            raise CliError(str(exc)) from exc
+        models.append((f'after calibration ({args.calibrated.name})', cal.geometry))
+    elif not args.no_calibration:
+        models.append(('after calibration (in-process, ball plate)',
+                       _calibrate_in_process(cfg, true, args)))
+    models.append(('true geometry (noise floor)', true))
+    return models
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.calibrated is not None and args.no_calibration:
+        raise CliError('give --calibrated or --no-calibration, not both')
+    if args.repetitions < 1 or args.samples < 1:
+        raise CliError('--repetitions and --samples must be >= 1')
+    true = virtual_machine(cfg.geometry, cfg.tolerances, args.seed)
+    results: list[tuple[str, PositionTestResult]] = []
+    for name, model in _models(cfg, true, args):
+        results.append((name, run_position_test(
+            model, true, np.random.default_rng([args.seed, STREAM_POSITION]), grid=args.grid,
+            repetitions=args.repetitions, samples=args.samples, noise_sigma=args.noise,
+            centre=args.centre, side=args.side, mpe=args.mpe * 1e-6,
+            reference_uncertainty=args.reference_u * 1e-6, coverage_factor=args.test_k)))
+    judged_name, judged = results[-2] if len(results) > 2 else results[0]
+    r0 = results[0][1]
+    u_max = max(r.expanded_uncertainty.max() for _, r in results)
+    lines = [f'virtual position test, seed {args.seed}: {r0.points.shape[0]} points '
+             f'({args.grid}^3 grid over the {args.side * 1e3:g} mm envelope at '
+             f'{tuple(round(v * 1e3, 1) for v in args.centre)} mm) x {args.repetitions} '
+             f'repetitions, {args.samples} samples/point, noise {args.noise * 1e9:g} nm/sample',
+             f'MPE(|P - X|) = {args.mpe:g} um (3-D error). Test uncertainty: repeatability of '
+             f'the dwell mean + reference u = {args.reference_u:g} um per axis, '
+             f'U = {args.test_k:g} sqrt(lambda_max) <= {u_max * 1e6:.4f} um',
+             f'ISO 14253-1: pass if |e| <= MPE - U = {(args.mpe * 1e-6 - u_max) * 1e6:.4f} um, '
+             f'fail if |e| > MPE + U, otherwise undecided', '']
+    rows = []
+    for name, r in results:
+        c = r.counts()
+        rx, ry, rz = r.rms_xyz * 1e6
+        rows.append((name, f'{r.max_error * 1e6:.4f}', f'{rx:.4f}/{ry:.4f}/{rz:.4f}',
+                     f'{r.rigid_residual_max * 1e6:.4f}',
+                     f"{c['pass']}/{c['undecided']}/{c['fail']}", r.decision.upper()))
+    lines.append(table(('model', 'max |e| um', 'RMS x/y/z um', 'max after rigid fit um',
+                        'pass/undecided/fail', 'decision'), rows))
+    lines += ['', f'test repeatability: predicted (noise) up to '
+                  f'{judged.predicted_repeatability.max() * 1e9:.3f} nm, observed over '
+                  f'repetitions {judged.observed_repeatability * 1e9:.3f} nm (RMS per axis)',
+              '"max after rigid fit": what a test with an artifact of unknown placement (E0, '
+              'ball plate) can see; the rest of |e| is a rigid motion of the whole envelope.',
+              f'position test ({judged_name}): {judged.decision.upper()}']
+    if args.plot is not None:
+        _plot(results, args.plot)
+    data: dict[str, Any] = {'seed': args.seed, 'mpe': args.mpe * 1e-6, 'judged': judged_name,
+                            'decision': judged.decision,
+                            'results': {name: r.summary() for name, r in results}}
+    emit(args, '\n'.join(lines), data)
+    return 0 if judged.decision == 'pass' else 1
+
+
+def _plot(results: list[tuple[str, PositionTestResult]], path: Path) -> None:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4.5), squeeze=False)
+    for ax, (name, r) in zip(axes[0], results, strict=True):
+        err = np.linalg.norm(r.errors.mean(axis=1), axis=1) * 1e6
+        sc = ax.scatter(r.points[:, 0] * 1e3, r.points[:, 1] * 1e3, c=err, s=20 + 0 * err,
+                        cmap='viridis')
+        fig.colorbar(sc, ax=ax, label='|e| um (mean of repetitions)')
+        ax.set_title(f'{name}\nmax {r.max_error * 1e6:.3f} um, {r.decision}', fontsize=9)
+        ax.set_xlabel('x mm')
+        ax.set_ylabel('y mm')
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
