@@ -136,16 +136,16 @@ def _scale(unit: str) -> tuple[float, str, float, str]:
 
 
 def _describe(task: Task) -> str:
-    p = task.points * 1e3 + 0.0
+    p = np.round(task.points * 1e3, 9) + 0.0
     if task.kind == 'distance':
         return (f'distance between ({p[0, 0]:.1f}, {p[0, 1]:.1f}, {p[0, 2]:.1f}) and '
                 f'({p[1, 0]:.1f}, {p[1, 1]:.1f}, {p[1, 2]:.1f}) mm')
     if task.kind == 'sphere':
-        c = task.origin * 1e3
+        c = np.round(task.origin * 1e3, 9) + 0.0
         return (f'least-squares sphere, {p.shape[0]} points on the hemisphere facing the '
                 f'frame, centre ({c[0]:.1f}, {c[1]:.1f}, {c[2]:.1f}) mm, radius '
                 f'{task.value[3] * 1e3:.1f} mm')
-    c = task.origin * 1e3 + 0.0  # no '-0.0'
+    c = np.round(task.origin * 1e3, 9) + 0.0  # no '-0.0' from rounding residue
     n = task.frame[2] + 0.0
     return (f'least-squares plane, {p.shape[0]} points, centroid ({c[0]:.1f}, {c[1]:.1f}, '
             f'{c[2]:.1f}) mm, normal ({n[0]:.3f}, {n[1]:.3f}, {n[2]:.3f})')
@@ -202,7 +202,8 @@ def _run(args: argparse.Namespace) -> int:
     tasks = build_tasks(args)
     conv = ('rectangular, sigma = eps/sqrt 3' if cfg.convention == 'rectangular'
             else f'normal, sigma = eps/{cfg.coverage_factor:g}')
-    lines = [f'task-specific uncertainty, geometry {cfg.geometry.name}, tolerances {conv}; '
+    where = f'{args.config}' if args.config is not None else f'geometry {cfg.geometry.name}'
+    lines = [f'task-specific uncertainty, {where}, tolerances {conv}; '
              f'parameter covariance: {lam_from}',
              f'random part: noise {args.noise * 1e9:g} nm per reading, mean of {args.samples} '
              f'readings per probed point; u = sqrt(u_sys^2 + u_rand^2) for one execution'
