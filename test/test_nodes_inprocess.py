@@ -282,3 +282,26 @@ def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness_f
     got = node.uncertainty_split()
     assert got['sigma_random.x'] == pytest.approx(2 * kv['sigma_random.x'], rel=1e-9)
     assert got['sigma_systematic.x'] == pytest.approx(kv['sigma_systematic.x'], rel=1e-12)
+
+
+def test_batched_mode_publishes_the_total_and_updates_the_split(ros_context) -> None:
+    from cmm_ros.core.task import random_covariance
+    from cmm_ros.nodes._batch import pack_legs, unpack_probe
+    node = KinematicsNode(context=ros_context,
+                          parameter_overrides=[Parameter('noise_sigma', value=3e-9)])
+    try:
+        cfg = CmmConfig()
+        pts = np.array([[0.0, 0.0, 0.4], [0.02, 0.01, 0.42], [0.0, 0.0, 0.4]])
+        legs = inverse(pts, cfg.geometry)
+        legs[2, 0] = math.nan                                  # last sample refused
+        out = node.process_block(pack_legs(np.array([10, 20, 30]), legs,
+                                           np.array([True, True, False])))
+        _, got_pts, cov, status = unpack_probe(out)
+        assert status.tolist() == [0, 0, 1]
+        expect = (output_covariance(pts[:2], cfg.geometry, cfg.parameter_covariance)
+                  + random_covariance(pts[:2], cfg.geometry, 3e-9))
+        np.testing.assert_allclose(cov[:2], expect, rtol=1e-9, atol=1e-12 * expect.max())
+        split = node.uncertainty_split()                      # the last *accepted* sample
+        assert split['last_point.x'] == pytest.approx(0.02, abs=1e-9)
+    finally:
+        node.destroy_node()
