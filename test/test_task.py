@@ -200,3 +200,5 @@ def test_cli_json_and_full_covariance_file(tmp_path, capsys):
     assert 'covariance' in capsys.readouterr().err
     assert cmm(['task-uncertainty', '--covariance', str(tmp_path / 'missing.npy')]) == 2
     assert cmm(['task-uncertainty', 'plane', '--plane-grid', '1']) == 2
+    assert cmm(['task-uncertainty', 'distance', '--p2', '0', '0', '0.6']) == 2
+    assert 'outside the leg stroke' in capsys.readouterr().err

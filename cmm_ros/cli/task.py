@@ -16,6 +16,7 @@ import numpy as np
 from ..core.errormodel import validate_parameter_covariance
 from ..core.geometry import GeometryError
 from ..core.gum_inputs import load_correlation
+from ..core.kinematics import inverse
 from ..core.task import (
     Task,
     TaskSimulation,
@@ -130,6 +131,18 @@ def build_tasks(args: argparse.Namespace) -> list[Task]:
     return out
 
 
+def _check_reachable(task: Task, cfg: Any) -> None:
+    """Refuse probing points outside the leg stroke (the machine cannot measure them)."""
+    g = cfg.geometry
+    legs = inverse(task.points, g) + np.asarray(g.leg_offset)
+    bad = np.flatnonzero(((legs < g.l_min) | (legs > g.l_max)).any(axis=1))
+    if bad.size:
+        p = task.points[bad[0]]
+        raise CliError(f'{task.kind}: {bad.size} probing point(s) are outside the leg stroke '
+                       f'[{g.l_min * 1e3:g}, {g.l_max * 1e3:g}] mm, first '
+                       f'({p[0] * 1e3:.1f}, {p[1] * 1e3:.1f}, {p[2] * 1e3:.1f}) mm')
+
+
 def _scale(unit: str) -> tuple[float, str, float, str]:
     """(value scale, value unit, uncertainty scale, uncertainty unit) for a SI unit."""
     return (1e3, 'mm', 1e6, 'um') if unit == 'm' else (1.0, 'rad', 1e6, 'urad')
@@ -200,6 +213,8 @@ def _run(args: argparse.Namespace) -> int:
     dist = args.distribution or ('uniform' if cfg.convention == 'rectangular' and diagonal
                                  else 'normal')
     tasks = build_tasks(args)
+    for task in tasks:
+        _check_reachable(task, cfg)
     conv = ('rectangular, sigma = eps/sqrt 3' if cfg.convention == 'rectangular'
             else f'normal, sigma = eps/{cfg.coverage_factor:g}')
     where = f'{args.config}' if args.config is not None else f'geometry {cfg.geometry.name}'
