@@ -49,8 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description='True vs measured points on a grid over the work envelope of the seeded '
                     'virtual machine, before and after calibration; each 3-D error is judged '
                     'against MPE with the test\'s expanded uncertainty U: pass if <= MPE - U, '
-                    'fail if > MPE + U, otherwise undecided (ISO 14253-1). Exit status 0 only '
-                    'if the judged model passes.')
+                    'fail if > MPE + U, otherwise undecided (ISO 14253-1). --config/--preset '
+                    'give the nominal configuration the virtual machine is drawn from (as for '
+                    'cmm calibrate --simulate); a calibrated file goes to --calibrated. Exit '
+                    'status 0 only if the judged model passes.')
     add_config_arguments(p)
     p.add_argument('--seed', type=int, default=0, help='virtual machine seed (as cmm calibrate)')
     p.add_argument('--calibrated', type=Path, metavar='FILE.yaml',
