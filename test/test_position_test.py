@@ -108,7 +108,9 @@ def test_undecided_when_the_error_is_within_u_of_the_mpe():
 
 
 def test_cli_before_after_and_the_same_calibration_as_cmm_calibrate(tmp_path, capsys):
-    assert cmm(['position-test', '--seed', '4', '--grid', '3', '--json']) == 1
+    png = tmp_path / 'pos.png'
+    assert cmm(['position-test', '--seed', '4', '--grid', '3', '--json', '--plot', str(png)]) == 1
+    assert png.stat().st_size > 10000
     data = json.loads(capsys.readouterr().out)
     names = list(data['results'])
     assert names[0].startswith('before') and names[1].startswith('after')

@@ -77,7 +77,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--test-k', type=float, default=2.0, metavar='K',
                    help='coverage factor of the test\'s expanded uncertainty (default 2)')
     p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
-    p.add_argument('--plot', type=Path, metavar='FILE.png', help='error vectors per z level')
+    p.add_argument('--plot', type=Path, metavar='FILE.png',
+                   help='sorted |e| against MPE and the undecided zone')
     p.set_defaults(func=_run)
 
 
@@ -166,18 +167,26 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _plot(results: list[tuple[str, PositionTestResult]], path: Path) -> None:
+    """|e| of every point and repetition, sorted, against MPE and the MPE +- U zones."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 4.5), squeeze=False)
-    for ax, (name, r) in zip(axes[0], results, strict=True):
-        err = np.linalg.norm(r.errors.mean(axis=1), axis=1) * 1e6
-        sc = ax.scatter(r.points[:, 0] * 1e3, r.points[:, 1] * 1e3, c=err, s=20 + 0 * err,
-                        cmap='viridis')
-        fig.colorbar(sc, ax=ax, label='|e| um (mean of repetitions)')
-        ax.set_title(f'{name}\nmax {r.max_error * 1e6:.3f} um, {r.decision}', fontsize=9)
-        ax.set_xlabel('x mm')
-        ax.set_ylabel('y mm')
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for (name, r), mk in zip(results, ('o', 's', '^', 'v'), strict=False):
+        e = np.sort(r.norms.ravel()) * 1e6
+        ax.semilogy(np.arange(e.size), np.maximum(e, 1e-6), mk, ms=3, label=f'{name}: '
+                    f'{r.decision}')
+    r0 = results[0][1]
+    u = max(r.expanded_uncertainty.max() for _, r in results)
+    m = r0.mpe * 1e6
+    ax.axhline(m, color='k', ls='--', label=f'MPE {m:g} um')
+    ax.axhspan(max(m - u * 1e6, 1e-6), m + u * 1e6, color='orange', alpha=0.3,
+               label=f'undecided (MPE +- U, U = {u * 1e6:.4f} um)')
+    ax.set_xlabel('point x repetition (sorted by |e|)')
+    ax.set_ylabel('|P - X|, um')
+    ax.set_title('virtual position test, ISO 14253-1 zones')
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which='both')
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
