@@ -12,7 +12,9 @@ from cmm_ros.cli import main as cmm
 from cmm_ros.core.acceptance import (
     AcceptanceError,
     envelope_grid,
+    length_test_uncertainty,
     position_test_uncertainty,
+    run_length_test,
     run_position_test,
 )
 from cmm_ros.core.calibration import virtual_machine
@@ -114,6 +116,10 @@ def test_cli_before_after_and_the_same_calibration_as_cmm_calibrate(tmp_path, ca
     data = json.loads(capsys.readouterr().out)
     names = list(data['results'])
     assert names[0].startswith('before') and names[1].startswith('after')
+    # E0 passes after the calibration while the positions fail: E0 cannot see them
+    after = data['results'][names[1]]
+    assert after['decision'] == 'fail' and after['e0']['decision'] == 'pass'
+    assert after['rigid_residual_max'] < 0.1 * after['max_error']
     assert data['results'][names[2]]['decision'] == 'pass'           # true geometry
     out = tmp_path / 'cal.yaml'
     assert cmm(['calibrate', '--simulate', '--seed', '4', '--out', str(out), '--json']) == 0
@@ -129,3 +135,15 @@ def test_cli_before_after_and_the_same_calibration_as_cmm_calibrate(tmp_path, ca
     assert cmm(['position-test', '--grid', '1', '--no-calibration']) == 2
     err = capsys.readouterr().err
     assert 'grid' in err and 'Traceback' not in err
+
+
+def test_length_test_uncertainty_is_the_scatter_of_e0_on_an_exact_machine():
+    true = virtual_machine(CFG.geometry, CFG.tolerances, 2)
+    res = run_length_test(true, true, np.random.default_rng(9), repetitions=20, samples=4,
+                          noise_sigma=5e-9)
+    u = length_test_uncertainty(true, samples=4, noise_sigma=5e-9, coverage_factor=1.0)
+    # 35 lengths x 19 degrees of freedom: se of the pooled variance ~ sqrt(2 / 665) = 5.5 %
+    ratio = math.sqrt(np.mean(res.errors.var(axis=2, ddof=1) / u ** 2))
+    assert ratio == pytest.approx(1.0, abs=0.15)
+    u2 = length_test_uncertainty(true, samples=4, noise_sigma=5e-9, gauge_uncertainty=1e-7)
+    np.testing.assert_allclose(u2, 2 * np.sqrt(u ** 2 + 1e-14), rtol=1e-12)

@@ -21,11 +21,15 @@ import numpy as np
 from ..core.acceptance import (
     DEFAULT_MPE_POSITION,
     STREAM_POSITION,
+    LengthTestResult,
     PositionTestResult,
+    length_test_uncertainty,
+    run_length_test,
     run_position_test,
 )
 from ..core.artifact import ArtifactError, load_artifact, standard_plate_poses
 from ..core.calibration import (
+    STREAM_ACCEPTANCE,
     STREAM_PROBING,
     CalibrationError,
     identify,
@@ -34,6 +38,7 @@ from ..core.calibration import (
     virtual_setup,
 )
 from ..core.config import CmmConfig, ConfigError, load_config
+from ..core.decision import decide, overall
 from ..core.geometry import Geometry
 from ._common import CliError, add_config_arguments, config_from_args, emit, table
 
@@ -74,6 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--reference-u', type=float, default=0.0, metavar='UM',
                    help='standard uncertainty of the reference positions per axis, um '
                         '(default 0: the virtual reference is exact)')
+    p.add_argument('--gauge-u', type=float, default=0.0, metavar='UM',
+                   help='standard uncertainty of the E0 reference lengths, um (default 0)')
     p.add_argument('--test-k', type=float, default=2.0, metavar='K',
                    help='coverage factor of the test\'s expanded uncertainty (default 2)')
     p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
@@ -124,12 +131,14 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError('--repetitions and --samples must be >= 1')
     true = virtual_machine(cfg.geometry, cfg.tolerances, args.seed)
     results: list[tuple[str, PositionTestResult]] = []
+    e0: dict[str, tuple[LengthTestResult, Any, str]] = {}
     for name, model in _models(cfg, true, args):
         results.append((name, run_position_test(
             model, true, np.random.default_rng([args.seed, STREAM_POSITION]), grid=args.grid,
             repetitions=args.repetitions, samples=args.samples, noise_sigma=args.noise,
             centre=args.centre, side=args.side, mpe=args.mpe * 1e-6,
             reference_uncertainty=args.reference_u * 1e-6, coverage_factor=args.test_k)))
+        e0[name] = _length_test(model, true, args)
     judged_name, judged = results[-2] if len(results) > 2 else results[0]
     r0 = results[0][1]
     u_max = max(r.expanded_uncertainty.max() for _, r in results)
@@ -146,24 +155,44 @@ def _run(args: argparse.Namespace) -> int:
     for name, r in results:
         c = r.counts()
         rx, ry, rz = r.rms_xyz * 1e6
+        lt, _, e0_decision = e0[name]
         rows.append((name, f'{r.max_error * 1e6:.4f}', f'{rx:.4f}/{ry:.4f}/{rz:.4f}',
                      f'{r.rigid_residual_max * 1e6:.4f}',
-                     f"{c['pass']}/{c['undecided']}/{c['fail']}", r.decision.upper()))
+                     f"{c['pass']}/{c['undecided']}/{c['fail']}", r.decision.upper(),
+                     f'{lt.max_abs_error * 1e6:.4f}', e0_decision.upper()))
     lines.append(table(('model', 'max |e| um', 'RMS x/y/z um', 'max after rigid fit um',
-                        'pass/undecided/fail', 'decision'), rows))
+                        'pass/undecided/fail', 'position', 'max |E0| um', 'E0'), rows))
     lines += ['', f'test repeatability: predicted (noise) up to '
                   f'{judged.predicted_repeatability.max() * 1e9:.3f} nm, observed over '
                   f'repetitions {judged.observed_repeatability * 1e9:.3f} nm (RMS per axis)',
               '"max after rigid fit": what a test with an artifact of unknown placement (E0, '
               'ball plate) can see; the rest of |e| is a rigid motion of the whole envelope.',
+              'E0: the ISO 10360-2-style length test of cmm acceptance-test (same machine, '
+              'same streams, MPE_E0 0.3 um + L/1000), with the same decision rule and its own '
+              f'U (repeatability of both ends along the line + gauge u = {args.gauge_u:g} um)',
               f'position test ({judged_name}): {judged.decision.upper()}']
     if args.plot is not None:
         _plot(results, args.plot)
     data: dict[str, Any] = {'seed': args.seed, 'mpe': args.mpe * 1e-6, 'judged': judged_name,
                             'decision': judged.decision,
-                            'results': {name: r.summary() for name, r in results}}
+                            'results': {name: {**r.summary(), 'e0': {
+                                **e0[name][0].summary(), 'expanded_uncertainty': e0[name][1],
+                                'decision': e0[name][2]}} for name, r in results}}
     emit(args, '\n'.join(lines), data)
     return 0 if judged.decision == 'pass' else 1
+
+
+def _length_test(model: Geometry, true: Geometry, args: argparse.Namespace
+                 ) -> tuple[LengthTestResult, Any, str]:
+    """E0 as ``cmm acceptance-test`` runs it, judged by ISO 14253-1 with its own U."""
+    lt = run_length_test(model, true, np.random.default_rng([args.seed, STREAM_ACCEPTANCE]),
+                         repetitions=args.repetitions, samples=args.samples,
+                         noise_sigma=args.noise)
+    u = length_test_uncertainty(model, samples=args.samples, noise_sigma=args.noise,
+                                gauge_uncertainty=args.gauge_u * 1e-6,
+                                coverage_factor=args.test_k)
+    dec = decide(np.abs(lt.errors), lt.mpe[..., None], u[..., None])
+    return lt, u, overall(dec.ravel())
 
 
 def _plot(results: list[tuple[str, PositionTestResult]], path: Path) -> None:

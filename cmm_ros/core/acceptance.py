@@ -64,6 +64,7 @@ __all__ = [
     'position_test_uncertainty',
     'PositionTestResult',
     'run_position_test',
+    'length_test_uncertainty',
 ]
 
 FloatArray = NDArray[np.float64]
@@ -494,3 +495,31 @@ def run_position_test(model: Geometry, true_geometry: Geometry, rng: np.random.G
     dec = decide(np.linalg.norm(errs, axis=2), mpe, u_exp[:, None])
     return PositionTestResult(pts, errs, float(mpe), u_exp, dec, float(coverage_factor),
                               float(reference_uncertainty), rep)
+
+
+def length_test_uncertainty(model: Geometry, *, samples: int, noise_sigma: float,
+                            quantum: float = PICOMETRE, gauge_uncertainty: float = 0.0,
+                            coverage_factor: float = 2.0, centre: Any = (0.0, 0.0, 0.400),
+                            side: float = 0.100) -> FloatArray:
+    """Expanded uncertainty U of the E0 test itself for each test length, m.
+
+    The repeatability of the two probed end points (dwell means, independent) along
+    the line, ``n^T (R_start + R_end) n``, plus the reference length's standard
+    uncertainty ``gauge_uncertainty`` (0 for the exact virtual gauge), times k.
+
+    Returns
+    -------
+    (7, 5) float array, m
+    """
+    if not (math.isfinite(gauge_uncertainty) and gauge_uncertainty >= 0):
+        raise AcceptanceError(f'gauge uncertainty must be finite and >= 0 m, got '
+                              f'{gauge_uncertainty!r}')
+    if not (math.isfinite(coverage_factor) and coverage_factor > 0):
+        raise AcceptanceError(f'coverage factor must be > 0, got {coverage_factor!r}')
+    ends, lengths = length_test_points(iso_lines(centre, side))
+    reading = math.sqrt(noise_sigma ** 2 + quantum ** 2 / 12.0)
+    rc = random_covariance(ends.reshape(-1, 3), model, reading, samples).reshape(
+        ends.shape[:3] + (3, 3))
+    n = (ends[:, :, 1] - ends[:, :, 0]) / lengths[..., None]
+    var = np.einsum('lka,lkab,lkb->lk', n, rc[:, :, 0] + rc[:, :, 1], n)
+    return np.asarray(coverage_factor * np.sqrt(var + gauge_uncertainty ** 2))
