@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errormodel import jacobian, leg_jacobian, validate_parameter_covariance
-from .geometry import Geometry, GeometryError
+from .geometry import Geometry
 from .kinematics import forward_ab
 
 __all__ = [
@@ -597,6 +597,8 @@ def simulate_task(task: Task, geometry: Geometry, param_cov: Any, *, machines: i
         raise TaskError('rng must be a numpy.random.Generator (seeded)')
     if not (isinstance(machines, (int, np.integer)) and machines >= 2):
         raise TaskError(f'machines must be an integer >= 2, got {machines!r}')
+    if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
+        raise TaskError(f'chunk must be an integer >= 1, got {chunk!r}')
     lam = validate_parameter_covariance(param_cov)
     _check_noise(noise_sigma, samples)
     dev = _draw_deviations(lam, int(machines), rng, distribution)
@@ -649,4 +651,4 @@ def _evaluate(task: Task, pts: FloatArray, fl_rms: FloatArray | None,
             fl_rms[:] = np.sqrt(np.mean(res ** 2, axis=1))
             fl_pv[:] = res.max(axis=1) - res.min(axis=1)
         return theta
-    raise GeometryError(f'unknown task kind {task.kind!r}')
+    raise TaskError(f'unknown task kind {task.kind!r}')
