@@ -1,0 +1,378 @@
+"""Coverage of the published uncertainty: how often the 95 % region holds the true error.
+
+The product of ``kinematics_node`` is a point **and** its covariance. Whether that
+covariance is honest is an empirical question about machines: build many virtual
+machines within tolerance (each deviation uniform within +-eps, exactly as
+``interferometer_node``'s simulator draws them, :func:`~cmm_ros.core.simulator.draw_true_geometry`),
+read the legs of each at known probe positions, and count how often the true error
+
+    e = (position the node computes from the readings with its configured geometry)
+        - (true probe position)
+
+lies inside the published 95 % ellipsoid ``e^T Lambda_F^-1 e <= k_p^2``, with
+``Lambda_F`` the covariance the node publishes at its computed point and
+``k_p = sqrt(chi2_3^-1(0.95)) = 2.7955`` (JCGM 102 7.7).
+
+Results are given per evaluation point (N independent machines: a Clopper-Pearson
+interval is exact) and pooled over the points (the points of one machine are
+correlated, so the pooled interval is narrower than the information it holds; the
+per-point intervals are the rigorous ones).
+
+Pure numpy/scipy; every draw takes an explicit :class:`numpy.random.Generator`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import beta
+
+from .errormodel import K95_3D, KinematicsModel
+from .geometry import Geometry, Tolerances
+from .kinematics import forward_ab
+
+__all__ = [
+    'K95_3D',
+    'CoverageResult',
+    'envelope_points',
+    'clopper_pearson',
+    'draw_deviations',
+    'machine_offsets',
+    'true_errors',
+    'mahalanobis2',
+    'coverage_of_models',
+    'coverage_over_machines',
+]
+
+FloatArray = NDArray[np.float64]
+
+#: Names of the points of :func:`envelope_points`, in order.
+ENVELOPE_POINT_NAMES: tuple[str, ...] = (
+    'centre', '+x', '-x', '+y', '-y', '+z', '-z',
+    '+x+y+z', '+x+y-z', '+x-y+z', '+x-y-z', '-x+y+z', '-x+y-z', '-x-y+z', '-x-y-z')
+
+
+def envelope_points(centre: Any = (0.0, 0.0, 0.4), half: float = 0.05) -> FloatArray:
+    """Centre, 6 face-centre (axis) points and 8 corners of a cube envelope.
+
+    Parameters
+    ----------
+    centre : (3,) array_like, m
+        Envelope centre (default: the 100 mm envelope centred at z = 400 mm).
+    half : float, m
+        Half the edge length (default 50 mm).
+
+    Returns
+    -------
+    (15, 3) float array, m
+        In the order of :data:`ENVELOPE_POINT_NAMES`.
+    """
+    c = np.asarray(centre, dtype=float).reshape(3)
+    if not (math.isfinite(half) and half > 0):
+        raise ValueError(f'half must be finite and > 0 m, got {half!r}')
+    pts = [np.zeros(3)]
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            v = np.zeros(3)
+            v[axis] = sign
+            pts.append(v)
+    for sx in (1.0, -1.0):
+        for sy in (1.0, -1.0):
+            for sz in (1.0, -1.0):
+                pts.append(np.array([sx, sy, sz]))
+    return c + half * np.array(pts)
+
+
+def clopper_pearson(k: Any, n: Any, level: float = 0.95) -> tuple[FloatArray, FloatArray]:
+    """Exact (Clopper-Pearson) two-sided confidence interval of a binomial proportion.
+
+    Parameters
+    ----------
+    k : int or array of int
+        Successes (inside the region).
+    n : int or array of int
+        Trials (> 0).
+    level : float
+        Confidence level in (0, 1).
+
+    Returns
+    -------
+    low, high : float arrays
+        Interval bounds of k / n.
+    """
+    k = np.asarray(k, dtype=float)
+    n = np.asarray(n, dtype=float)
+    if np.any(n <= 0) or np.any(k < 0) or np.any(k > n):
+        raise ValueError(f'need 0 <= k <= n and n > 0, got k={k!r}, n={n!r}')
+    if not 0.0 < level < 1.0:
+        raise ValueError(f'level must be in (0, 1), got {level!r}')
+    a = 0.5 * (1.0 - level)
+    with np.errstate(invalid='ignore'):
+        low = np.where(k > 0, beta.ppf(a, k, n - k + 1), 0.0)
+        high = np.where(k < n, beta.ppf(1.0 - a, k + 1, n - k), 1.0)
+    return np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+
+
+def draw_deviations(tolerances: Tolerances, n: int, rng: np.random.Generator) -> FloatArray:
+    """(n, 15) parameter deviations, each uniform within its +-eps (canonical order).
+
+    The leg entries are the interferometer zero offsets (as ``draw_true_geometry``
+    draws them). The same distribution as the simulator's, vectorised (not the same
+    random stream).
+    """
+    if n < 1:
+        raise ValueError(f'number of machines must be >= 1, got {n!r}')
+    return rng.uniform(-1.0, 1.0, (int(n), 15)) * tolerances.eps
+
+
+def machine_offsets(nominal: Geometry, deviations: Any) -> tuple[FloatArray, FloatArray,
+                                                                  FloatArray]:
+    """Joint offsets and leg offsets of machines given by canonical deviations.
+
+    Parameters
+    ----------
+    nominal : Geometry
+    deviations : (N, 15) array_like
+        Canonical parameter deviations (m, rad); the l entries are leg offsets.
+
+    Returns
+    -------
+    a, b, o : (N, 3) float arrays, m
+    """
+    d = np.asarray(deviations, dtype=float)
+    if d.ndim != 2 or d.shape[1] != 15:
+        raise ValueError(f'deviations must have shape (N, 15), got {d.shape}')
+    rp = np.asarray(nominal.platform_radius) + d[:, 3:6]
+    rf = np.asarray(nominal.frame_radius) + d[:, 6:9]
+    thp = np.asarray(nominal.platform_angle) + d[:, 9:12]
+    thf = np.asarray(nominal.frame_angle) + d[:, 12:15]
+    a = rf * np.cos(thf) - rp * np.cos(thp)
+    b = rf * np.sin(thf) - rp * np.sin(thp)
+    o = np.asarray(nominal.leg_offset) + d[:, 0:3]
+    return a, b, o
+
+
+def true_errors(model: KinematicsModel, a: Any, b: Any, o: Any, points: Any,
+                rng: np.random.Generator | None = None, noise_sigma: float = 0.0
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Errors of the node's positions on machines (a, b, o) at true points.
+
+    Parameters
+    ----------
+    model : KinematicsModel
+        What the node computes with (its configured geometry and covariance).
+    a, b, o : (N, 3) array_like, m
+        True joint offsets and leg zero offsets of N machines.
+    points : (P, 3) array_like, m
+        True probe positions.
+    rng : numpy.random.Generator, optional
+        Interferometer noise (needed when ``noise_sigma`` > 0).
+    noise_sigma : float, m
+        White noise per reading.
+
+    Returns
+    -------
+    errors : (N, P, 3) float array, m
+        Computed minus true position (NaN where the node refuses the sample).
+    computed : (N, P, 3) float array, m
+    cov : (N, P, 3, 3) float array, m^2
+        The published covariance of each computed point.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    o = np.asarray(o, dtype=float)
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    n, p = a.shape[0], pts.shape[0]
+    ux = pts[None, :, 0:1] - a[:, None, :]
+    uy = pts[None, :, 1:2] - b[:, None, :]
+    legs = np.sqrt(ux * ux + uy * uy + pts[None, :, 2:3] ** 2) - o[:, None, :]  # readings
+    if noise_sigma > 0.0:
+        if rng is None:
+            raise ValueError('noise_sigma > 0 needs an rng')
+        legs = legs + rng.standard_normal(legs.shape) * noise_sigma
+    computed, cov, status = model.solve(legs.reshape(-1, 3))
+    computed = computed.reshape(n, p, 3)
+    return computed - pts[None], computed, cov.reshape(n, p, 3, 3)
+
+
+def mahalanobis2(errors: Any, cov: Any) -> FloatArray:
+    """Squared Mahalanobis distances e^T C^-1 e of (..., 3) errors and (..., 3, 3) C."""
+    e = np.asarray(errors, dtype=float)
+    c = np.asarray(cov, dtype=float)
+    with np.errstate(invalid='ignore'):
+        sol = np.linalg.solve(c, e[..., None])[..., 0]
+    return np.asarray(np.einsum('...i,...i->...', e, sol))
+
+
+@dataclass(frozen=True)
+class CoverageResult:
+    """Fractions of true errors inside the published region.
+
+    Attributes
+    ----------
+    points : (P, 3) float array, m
+    names : tuple of str
+    d2 : (N, P) float array
+        Squared Mahalanobis distances (NaN where a sample was refused).
+    errors : (N, P, 3) float array, m
+    sigma : (N, P, 3) float array, m
+        Published per-axis standard uncertainties.
+    k : float
+        Coverage factor of the region (k_p = 2.7955 for 95 % in 3-D).
+    level : float
+        Confidence level of the Clopper-Pearson intervals.
+    """
+
+    points: FloatArray
+    names: tuple[str, ...]
+    d2: FloatArray
+    errors: FloatArray
+    sigma: FloatArray
+    k: float = K95_3D
+    level: float = 0.95
+
+    @property
+    def inside(self) -> NDArray[np.bool_]:
+        """(N, P) true error inside the region (False where refused)."""
+        with np.errstate(invalid='ignore'):
+            return np.asarray(self.d2 <= self.k * self.k)
+
+    @property
+    def n_valid(self) -> NDArray[np.intp]:
+        """(P,) samples that were not refused, per point."""
+        return np.asarray(np.sum(np.isfinite(self.d2), axis=0))
+
+    @property
+    def per_point(self) -> FloatArray:
+        """(P,) fraction inside, per point."""
+        return np.asarray(np.sum(self.inside, axis=0) / np.maximum(self.n_valid, 1))
+
+    def per_point_interval(self) -> tuple[FloatArray, FloatArray]:
+        """(P,) Clopper-Pearson bounds of :attr:`per_point`."""
+        return clopper_pearson(np.sum(self.inside, axis=0), np.maximum(self.n_valid, 1),
+                               self.level)
+
+    @property
+    def pooled(self) -> float:
+        """Fraction inside over every machine and point."""
+        return float(np.sum(self.inside) / max(int(np.sum(self.n_valid)), 1))
+
+    def pooled_interval(self) -> tuple[float, float]:
+        """Clopper-Pearson bounds of :attr:`pooled` (treats the samples as independent)."""
+        lo, hi = clopper_pearson(int(np.sum(self.inside)), max(int(np.sum(self.n_valid)), 1),
+                                 self.level)
+        return float(lo), float(hi)
+
+    @property
+    def rms_error(self) -> FloatArray:
+        """(3,) RMS of the true error per axis over machines and points, m."""
+        return np.sqrt(np.nanmean(self.errors.reshape(-1, 3) ** 2, axis=0))
+
+    @property
+    def rms_sigma(self) -> FloatArray:
+        """(3,) RMS of the published per-axis sigma over machines and points, m."""
+        return np.sqrt(np.nanmean(self.sigma.reshape(-1, 3) ** 2, axis=0))
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready dictionary (SI units)."""
+        lo, hi = self.per_point_interval()
+        plo, phi = self.pooled_interval()
+        return {
+            'k': self.k, 'level': self.level, 'n_machines': int(self.d2.shape[0]),
+            'pooled': self.pooled, 'pooled_interval': [plo, phi],
+            'rms_error': self.rms_error, 'rms_sigma': self.rms_sigma,
+            'points': [{'name': nm, 'point': pt, 'fraction': f, 'interval': [lw, hg],
+                        'n': int(nv)}
+                       for nm, pt, f, lw, hg, nv in zip(self.names, self.points,
+                                                        self.per_point, lo, hi, self.n_valid,
+                                                        strict=True)],
+        }
+
+
+def coverage_of_models(models: Any, machines: Any, points: Any,
+                       names: tuple[str, ...] | None = None, *,
+                       rng: np.random.Generator | None = None, noise_sigma: float = 0.0,
+                       k: float = K95_3D) -> CoverageResult:
+    """Coverage when machine j is measured with model j (e.g. after its own calibration).
+
+    Parameters
+    ----------
+    models : sequence of KinematicsModel (length N), or one shared model
+    machines : sequence of Geometry (length N)
+        The true machines.
+    points : (P, 3) array_like, m
+    names : tuple of str, optional
+    rng, noise_sigma :
+        Interferometer noise, as :func:`true_errors`.
+    k : float
+        Coverage factor of the region.
+    """
+    machines = list(machines)
+    if not machines:
+        raise ValueError('need at least one machine')
+    shared = isinstance(models, KinematicsModel)
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    if shared:
+        a = np.array([g.joint_offsets()[0] for g in machines])
+        b = np.array([g.joint_offsets()[1] for g in machines])
+        o = np.array([g.leg_offset for g in machines], dtype=float)
+        err, _, cov = true_errors(models, a, b, o, pts, rng, noise_sigma)
+    else:
+        models = list(models)
+        if len(models) != len(machines):
+            raise ValueError(f'{len(models)} models for {len(machines)} machines')
+        errs, covs = [], []
+        for model, g in zip(models, machines, strict=True):
+            ga, gb = g.joint_offsets()
+            e, _, c = true_errors(model, ga[None], gb[None], np.asarray(g.leg_offset)[None],
+                                  pts, rng, noise_sigma)
+            errs.append(e[0])
+            covs.append(c[0])
+        err, cov = np.array(errs), np.array(covs)
+    return _result(err, cov, pts, names, k)
+
+
+def coverage_over_machines(model: KinematicsModel, nominal: Geometry, tolerances: Tolerances,
+                           n: int, rng: np.random.Generator, points: Any | None = None,
+                           names: tuple[str, ...] | None = None, *,
+                           noise_sigma: float = 0.0, k: float = K95_3D) -> CoverageResult:
+    """Coverage of ``model`` over ``n`` machines drawn uniformly within the tolerances.
+
+    Parameters
+    ----------
+    model : KinematicsModel
+        The node's configuration (geometry and published covariance).
+    nominal : Geometry
+        The design the machines are built to (deviations are drawn around it).
+    tolerances : Tolerances
+        Build tolerances +-eps (the leg tolerance bounds the interferometer zero offsets).
+    n : int
+        Number of machines.
+    rng : numpy.random.Generator
+        Draws the machines (then the noise, when ``noise_sigma`` > 0).
+    points : (P, 3) array_like, m, optional
+        Default: :func:`envelope_points` (centre, axis and corner points of the 100 mm
+        envelope).
+    """
+    if points is None:
+        points = envelope_points()
+        names = ENVELOPE_POINT_NAMES if names is None else names
+    a, b, o = machine_offsets(nominal, draw_deviations(tolerances, n, rng))
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    err, _, cov = true_errors(model, a, b, o, pts, rng, noise_sigma)
+    return _result(err, cov, pts, names, k)
+
+
+def _result(err: FloatArray, cov: FloatArray, pts: FloatArray, names: tuple[str, ...] | None,
+            k: float) -> CoverageResult:
+    if names is None:
+        names = tuple(f'p{i}' for i in range(pts.shape[0]))
+    if len(names) != pts.shape[0]:
+        raise ValueError(f'{len(names)} names for {pts.shape[0]} points')
+    d2 = mahalanobis2(err, cov)
+    sig = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
+    return CoverageResult(pts, tuple(names), d2, err, sig, float(k))
