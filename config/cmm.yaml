@@ -1,6 +1,10 @@
 # cmm_ros parameters shared by every node (ROS 2 parameters file).
 # SI units throughout: m, rad, s. Values are the source's `design` preset and its
-# tolerances (+-eps, treated as k = 3 standard deviations). Use with
+# tolerances +-eps. The live stack states the uncertainty of a machine built anywhere
+# within +-eps: the rectangular convention, sigma = eps / sqrt 3 (GUM 4.3.7); over
+# 100,000 machines drawn within tolerance its 95 % ellipsoid holds 96.3 % of the true
+# errors (the source's eps = 3 sigma: 51.6 %), docs/uncertainty.md. The source's
+# convention is one line away: convention: normal, coverage_factor: 3.0. Use with
 #   ros2 run cmm_ros kinematics_node --ros-args --params-file config/cmm.yaml
 /**:
   ros__parameters:
@@ -19,5 +23,11 @@
       frame_radius: [2.0e-6, 2.0e-6, 2.0e-6]       # eps(Rf_i), m
       platform_angle: [8.726646259971648e-6, 8.726646259971648e-6, 8.726646259971648e-6]  # 0.0005 deg
       frame_angle: [8.726646259971648e-6, 8.726646259971648e-6, 8.726646259971648e-6]
-      convention: normal      # normal: sigma = eps / coverage_factor; rectangular: eps / sqrt(3)
-      coverage_factor: 3.0
+      convention: rectangular # rectangular: sigma = eps / sqrt(3); normal: sigma = eps / coverage_factor
+      coverage_factor: 3.0    # k of the normal convention (the source: 3)
+      # covariance: [225 values]  full 15x15 parameter covariance (row-major, canonical
+      #   order), replaces the diagonal above; `cmm calibrate --out F.yaml` writes it
+    guard:
+      sigma_max: 1.75e-6      # workspace_guard_node: limit on the principal sigma, m (with
+                              # the rectangular convention the envelope core is 1.58-1.72 um,
+                              # its corners 1.82-1.91 um; 1.0e-6 goes with the source's k = 3)

@@ -370,6 +370,19 @@ def _invalid_values() -> list[tuple[str, object, str]]:
             out.append((spec.name, 'bogus', 'choice'))
             continue
         d = spec.default
+        if spec.name == 'tolerance.covariance':  # 15 x 15, row-major (unset by default)
+            eye = list(np.eye(15).reshape(-1) * 1e-12)
+            asym = list(eye)
+            asym[1] = 0.5e-12
+            not_psd = list(eye)
+            not_psd[1] = not_psd[15] = 2e-12
+            nan = list(eye)
+            nan[7] = math.nan
+            out.append((spec.name, eye[:224], 'wrong count'))
+            out.append((spec.name, asym, 'asymmetric'))
+            out.append((spec.name, not_psd, 'not positive semi-definite'))
+            out.append((spec.name, nan, 'NaN element'))
+            continue
         if isinstance(d, list):
             out.append((spec.name, [d[0], spec.high * 10 + 1, d[2]], 'element above range'))
             out.append((spec.name, [d[0], d[1], math.nan], 'NaN element'))
@@ -390,7 +403,7 @@ NAMES = sorted({n for n, _, _ in INVALID})
 
 def test_every_shared_parameter_has_invalid_cases() -> None:
     assert {s.name for s in shared_specs(preset('design'))} == set(NAMES)
-    assert len(NAMES) == 14
+    assert len(NAMES) == 15
 
 
 @pytest.mark.parametrize('name, value, what', INVALID,
@@ -401,7 +414,7 @@ def test_invalid_parameter_refused_at_start_and_live(ros_context, name, value, w
         KinematicsNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
     node = WorkspaceGuardNode(context=ros_context)
     try:
-        before = node.get_parameter(name).value
+        before = _value(node, name)
         res = node.set_parameters([Parameter(name, value=value)])[0]
         assert not res.successful
         if what == 'integer for a double':
@@ -411,11 +424,20 @@ def test_invalid_parameter_refused_at_start_and_live(ros_context, name, value, w
         else:
             assert name in res.reason or (what == 'collinear joints'
                                           and 'collinear' in res.reason)
-        after = node.get_parameter(name).value
+        after = _value(node, name)
         assert list(np.atleast_1d(after)) == list(np.atleast_1d(before))
         assert node.guard.decide([0.0, 0.01, 0.4]).accepted     # still the old geometry
     finally:
         node.destroy_node()
+
+
+def _value(node, name: str) -> object:
+    """A parameter's value; None for a declared but unset one (tolerance.covariance)."""
+    from rclpy.exceptions import ParameterUninitializedException
+    try:
+        return node.get_parameter(name).value
+    except ParameterUninitializedException:
+        return None
 
 
 def _ros_value(v: object) -> str:
@@ -430,7 +452,7 @@ EXES = ('kinematics_node', 'workspace_guard_node', 'interferometer_node')
 
 @pytest.mark.multiprocess
 def test_executables_exit_2_naming_each_invalid_parameter(tmp_path) -> None:
-    """One invalid value per parameter (14), each given to one of the three executables."""
+    """One invalid value per parameter (15), each given to one of the three executables."""
     cases = []
     for i, name in enumerate(NAMES):
         value, what = next((v, w) for n, v, w in INVALID if n == name and 'NaN' not in w)

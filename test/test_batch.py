@@ -76,7 +76,10 @@ def test_model_full_covariance_and_inconsistent() -> None:
     legs = inverse(_points(20), g)
     pts, cov, status = model.solve(np.vstack([legs, [[0.2, 0.2, 0.2]]]))
     assert STATUS_NAMES[status[-1]] == 'inconsistent'
-    np.testing.assert_allclose(cov[:-1], output_covariance(pts[:-1], g, lam), rtol=1e-12)
+    ref = output_covariance(pts[:-1], g, lam)
+    # two implementations (machine form vs 15-parameter form): rounding of the small
+    # off-diagonal terms is relative to the variances
+    np.testing.assert_allclose(cov[:-1], ref, rtol=1e-12, atol=1e-12 * float(np.abs(ref).max()))
     st, p, c = model.solve_one(*legs[0])
     assert st == 0 and c[1] == pytest.approx(cov[0, 0, 1], rel=1e-12)
     with pytest.raises(ValueError, match='range_margin'):

@@ -47,7 +47,8 @@ def test_default_tolerances_are_the_source_values():
 
 def test_config_file_round_trip(tmp_path, repo):
     cfg = load_config(repo / 'config' / 'cmm.yaml')
-    assert cfg == CmmConfig()
+    # the live stack's file: the source's design and tolerances, rectangular convention
+    assert cfg == CmmConfig(convention='rectangular')
     out = tmp_path / 'x.yaml'
     out.write_text(CmmConfig(Geometry(l_max=0.5)).to_yaml())
     assert load_config(out).geometry.l_max == 0.5

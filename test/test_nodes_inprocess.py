@@ -72,7 +72,7 @@ def test_kinematics_known_point_and_refusals(ros_context, harness_factory) -> No
     poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
     points = h.listen(PointStamped, 'probe/point')
     pub = h.probe.create_publisher(JointState, 'joint_states', 1000)
-    cfg = CmmConfig()
+    cfg = CmmConfig(convention='rectangular')  # the nodes' default
     target = np.array([0.012, -0.021, 0.41])
     legs = inverse(target, cfg.geometry)
     bad = [
@@ -155,7 +155,7 @@ def test_guard_then_interferometer_moves_there(ros_context, harness_factory) -> 
     wait_for(at_target, 10.0, h.spin, 'platform at the accepted target')
     assert [r.message for r in rejected] == ['unreachable', 'sigma_too_high']
     vals = {kv.key: float(kv.value) for kv in rejected[1].values if kv.key != 'frame_id'}
-    assert vals['sigma_principal'] > vals['sigma_max'] == 1e-6
+    assert vals['sigma_principal'] > vals['sigma_max'] == 1.75e-6  # the guard's default
     assert vals['k95'] == pytest.approx(2.796, abs=1e-3)
     # stamps on the exact sample grid of 500 Hz
     ns = np.array([s.header.stamp.sec * 10**9 + s.header.stamp.nanosec for s in states])

@@ -48,9 +48,11 @@ def config_from_args(args: argparse.Namespace) -> CmmConfig:
     k = getattr(args, 'coverage_factor', None)
     rect = getattr(args, 'rectangular', False)
     if k is not None or rect:
+        # --k K selects the normal convention (eps = K sigma) even where the file says
+        # rectangular (config/cmm.yaml): the source's convention stays one flag away
         cfg = CmmConfig(cfg.geometry, cfg.tolerances,
-                        'rectangular' if rect else cfg.convention,
-                        k if k is not None else cfg.coverage_factor)
+                        'rectangular' if rect else 'normal',
+                        k if k is not None else cfg.coverage_factor, cfg.covariance)
     return cfg
 
 

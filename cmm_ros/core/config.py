@@ -11,6 +11,16 @@ holds the geometry and tolerances every node shares. Keys (SI units)::
     tolerance.platform_angle, tolerance.frame_angle (rad)   # +-eps, 3 values each
     tolerance.convention: normal   # or rectangular
     tolerance.coverage_factor: 3.0 # k, sigma = eps / k for 'normal'
+    tolerance.covariance: [..225..] # optional: full 15 x 15 parameter covariance
+                                   # (row-major, canonical order, m^2 / m rad / rad^2),
+                                   # e.g. after calibration; replaces the tolerances'
+                                   # diagonal covariance when present
+
+Conventions: the source's eps = 3 sigma (``normal``, k = 3) is :class:`CmmConfig`'s
+default, which the commands that reproduce the source use; the live stack
+(``config/cmm.yaml``, the nodes' parameter defaults, ``cmm session``) states the
+uncertainty of a machine built anywhere within +-eps: ``rectangular``
+(sigma = eps / sqrt 3, GUM 4.3.7), chosen by the coverage test (docs/uncertainty.md).
 
 This module is pure Python/numpy; the nodes declare the same names as ROS parameters.
 """
@@ -28,10 +38,11 @@ import yaml
 from numpy.typing import NDArray
 
 from ._yaml import read_yaml
+from .errormodel import validate_parameter_covariance
 from .geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
 
 __all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
-           'read_ros_parameters']
+           'read_ros_parameters', 'parse_covariance']
 
 Convention = Literal['normal', 'rectangular']
 
@@ -57,6 +68,7 @@ class CmmConfig:
     tolerances: Tolerances = field(default_factory=Tolerances)
     convention: Convention = 'normal'
     coverage_factor: float = 3.0
+    covariance: NDArray[np.float64] | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if self.convention not in ('normal', 'rectangular'):
@@ -66,16 +78,32 @@ class CmmConfig:
         k = self.coverage_factor
         if not (isinstance(k, (int, float)) and math.isfinite(k) and k > 0):
             raise ConfigError(f'tolerance.coverage_factor must be finite and > 0, got {k!r}')
+        if self.covariance is not None:
+            object.__setattr__(self, 'covariance', parse_covariance(self.covariance))
 
     @property
     def sigma(self) -> NDArray[np.float64]:
         """(15,) parameter standard uncertainties (m, rad)."""
+        if self.covariance is not None:
+            return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
         return self.tolerances.sigma(self.convention, self.coverage_factor)
 
     @property
     def parameter_covariance(self) -> NDArray[np.float64]:
-        """(15, 15) diagonal parameter covariance."""
-        return np.diag(self.sigma ** 2)
+        """(15, 15) parameter covariance: ``tolerance.covariance`` if given, else the
+        diagonal one of the tolerances and the convention."""
+        if self.covariance is not None:
+            return self.covariance.copy()
+        return np.diag(self.tolerances.sigma(self.convention, self.coverage_factor) ** 2)
+
+    @property
+    def convention_text(self) -> str:
+        """How the published covariance is obtained, for reports."""
+        if self.covariance is not None:
+            return 'full parameter covariance (tolerance.covariance, e.g. after calibration)'
+        if self.convention == 'rectangular':
+            return 'rectangular: sigma = eps / sqrt 3 (GUM 4.3.7)'
+        return f'normal: sigma = eps / {self.coverage_factor:g} (eps = {self.coverage_factor:g} sigma)'
 
     def to_parameters(self) -> dict[str, Any]:
         """Flat ROS parameter dictionary (the keys of ``config/cmm.yaml``)."""
@@ -85,12 +113,58 @@ class CmmConfig:
         out.update({f'tolerance.{k}': v for k, v in self.tolerances.to_dict().items()})
         out['tolerance.convention'] = self.convention
         out['tolerance.coverage_factor'] = float(self.coverage_factor)
+        if self.covariance is not None:
+            out['tolerance.covariance'] = [float(v) for v in self.covariance.reshape(-1)]
         return out
 
     def to_yaml(self) -> str:
         """A ROS 2 parameters file (``/**: ros__parameters:``) for this configuration."""
         return yaml.safe_dump({'/**': {'ros__parameters': self.to_parameters()}},
-                              sort_keys=False)
+                              sort_keys=False, default_flow_style=None, width=100)
+
+    def with_covariance(self, covariance: Any | None) -> CmmConfig:
+        """A copy whose published parameter covariance is ``covariance`` (or none)."""
+        return CmmConfig(self.geometry, self.tolerances, self.convention, self.coverage_factor,
+                         None if covariance is None else np.asarray(covariance, dtype=float))
+
+    def with_convention(self, convention: str, coverage_factor: float | None = None
+                        ) -> CmmConfig:
+        """A copy with another tolerance convention (keeps a full covariance)."""
+        return CmmConfig(self.geometry, self.tolerances, convention,  # type: ignore[arg-type]
+                         self.coverage_factor if coverage_factor is None else coverage_factor,
+                         self.covariance)
+
+
+def parse_covariance(value: Any) -> NDArray[np.float64]:
+    """Validate ``tolerance.covariance``: 225 values (row-major) or a (15, 15) matrix.
+
+    Finite, symmetric (relative 1e-9), positive semi-definite, non-negative variances.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``tolerance.covariance`` and what is wrong.
+    """
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError('tolerance.covariance must be 225 numbers (15 x 15, row-major, '
+                          f'canonical order), got {value!r:.60}') from None
+    if arr.size != 225 or arr.ndim not in (1, 2) or (arr.ndim == 2 and arr.shape != (15, 15)):
+        raise ConfigError('tolerance.covariance must have 225 values (15 x 15, row-major, '
+                          f'canonical order), got shape {arr.shape}')
+    arr = arr.reshape(15, 15)
+    if not np.isfinite(arr).all():
+        i = int(np.flatnonzero(~np.isfinite(arr.reshape(-1)))[0])
+        raise ConfigError(f'tolerance.covariance[{i}] must be finite, got {arr.reshape(-1)[i]!r}')
+    scale = float(np.max(np.abs(arr))) or 1.0
+    if not np.allclose(arr, arr.T, rtol=0.0, atol=1e-9 * scale):
+        raise ConfigError('tolerance.covariance must be symmetric (entry [i*15+j] = [j*15+i])')
+    arr = 0.5 * (arr + arr.T)
+    try:
+        return validate_parameter_covariance(arr)
+    except GeometryError as exc:
+        raise ConfigError(f'tolerance.covariance: {exc}') from None
 
 
 def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None) -> CmmConfig:
@@ -104,9 +178,13 @@ def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None
     tol: dict[str, Any] = {}
     convention = 'normal'
     k = 3.0
+    cov = None
     for key, value in params.items():
         if key.startswith('geometry.'):
             geo[key[len('geometry.'):]] = value
+        elif key == 'tolerance.covariance':
+            cov = None if value is None or (hasattr(value, '__len__') and len(value) == 0) \
+                else parse_covariance(value)
         elif key == 'tolerance.convention':
             convention = str(value)
         elif key == 'tolerance.coverage_factor':
@@ -118,7 +196,8 @@ def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None
         elif key.startswith('tolerance.'):
             tol[key[len('tolerance.'):]] = value
     geometry = Geometry.from_dict(geo, base=base, name=name or base.name)
-    return CmmConfig(geometry, Tolerances.from_dict(tol), convention, k)  # type: ignore[arg-type]
+    return CmmConfig(geometry, Tolerances.from_dict(tol), convention, k,  # type: ignore[arg-type]
+                     cov)
 
 
 def read_ros_parameters(path: str | Path, node_name: str | None = None) -> dict[str, Any]:

@@ -33,6 +33,7 @@ __all__ = [
     'leg_jacobian',
     'output_covariance',
     'validate_parameter_covariance',
+    'machine_covariance',
     'principal_sigma',
     'K95_3D',
     'KinematicsModel',
@@ -502,6 +503,95 @@ class _DiagonalKernel:
             points_out[~ok] = np.nan
 
 
+def machine_covariance(geometry: Geometry, param_cov: Any) -> FloatArray:
+    """Covariance of the nine kinematic numbers (a_i, b_i, o_i) from a 15-parameter one.
+
+    Only the planar joint offsets ``a_i = Rf_i cos thf_i - Rp_i cos thp_i``,
+    ``b_i = Rf_i sin thf_i - Rp_i sin thp_i`` and the leg zero offsets ``o_i`` (the
+    ``l_i`` entries) enter the kinematics, so to first order
+    ``J Lambda_p J^T = J_m (T Lambda_p T^T) J_m^T`` with ``T = d(a, b, o)/dp`` (9 x 15).
+
+    Parameters
+    ----------
+    geometry : Geometry
+    param_cov : (15,) or (15, 15) array_like
+        Canonical parameter variances or covariance.
+
+    Returns
+    -------
+    (9, 9) float array, m^2
+        In leg-block order ``a1 b1 o1 a2 b2 o2 a3 b3 o3``.
+    """
+    lam = validate_parameter_covariance(param_cov)
+    rf = np.asarray(geometry.frame_radius)
+    rp = np.asarray(geometry.platform_radius)
+    cf, sf = np.cos(geometry.frame_angle), np.sin(geometry.frame_angle)
+    cp, sp = np.cos(geometry.platform_angle), np.sin(geometry.platform_angle)
+    t = np.zeros((9, 15))
+    for i in range(3):
+        il, irp, irf, ithp, ithf = leg_block_indices(i)
+        t[3 * i, [irp, irf, ithp, ithf]] = (-cp[i], cf[i], rp[i] * sp[i], -rf[i] * sf[i])
+        t[3 * i + 1, [irp, irf, ithp, ithf]] = (-sp[i], sf[i], -rp[i] * cp[i], rf[i] * cf[i])
+        t[3 * i + 2, il] = 1.0
+    out = t @ lam @ t.T
+    return np.asarray(0.5 * (out + out.T))
+
+
+def _full_terms(pts: FloatArray, c: _LegConstants, lam_m: FloatArray
+                ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
+                           FloatArray, NDArray[np.bool_]]:
+    """(xx, xy, xz, yy, yz, zz, singular) for a full Lambda through its (9, 9) machine form.
+
+    With q_i = (ux_i, uy_i, L_i) the sensitivities of G_i to (a_i, b_i, o_i),
+    ``M_ij = q_i^T Lambda_m[i, j] q_j`` and ``Lambda_F = sum_ij M_ij w_i w_j^T``
+    (``w_i`` the columns of U^-1, :class:`_Frames`).
+    """
+    x = np.ascontiguousarray(pts[:, 0])
+    y = np.ascontiguousarray(pts[:, 1])
+    z = np.ascontiguousarray(pts[:, 2])
+    z2 = z * z
+    inv = 1.0 / (c.d2 * z)
+    lprod = np.ones_like(x)
+    q = []
+    wz = []
+    for i in range(3):
+        ux = x - c.a[i]
+        uy = y - c.b[i]
+        l2 = ux * ux + uy * uy + z2
+        lprod *= l2
+        q.append((ux, uy, np.sqrt(l2)))
+        w = x * c.alpha[i]
+        w += y * c.beta[i]
+        w += c.gamma[i]
+        w *= inv
+        wz.append(w)
+    xx = np.zeros_like(x)
+    xy = np.zeros_like(x)
+    yy = np.zeros_like(x)
+    xz = np.zeros_like(x)
+    yz = np.zeros_like(x)
+    zz = np.zeros_like(x)
+    for i in range(3):
+        for j in range(i, 3):
+            blk = lam_m[3 * i:3 * i + 3, 3 * j:3 * j + 3]
+            m = np.zeros_like(x)
+            for r in range(3):
+                for s_ in range(3):
+                    v = blk[r, s_]
+                    if v != 0.0:
+                        m += (v * q[i][r]) * q[j][s_]
+            # symmetric pair (i, j) and (j, i) contribute w_i w_j^T + w_j w_i^T
+            f = 1.0 if i == j else 2.0
+            xx += m * (f * c.wx[i] * c.wx[j])
+            yy += m * (f * c.wy[i] * c.wy[j])
+            xy += m * (0.5 * f * (c.wx[i] * c.wy[j] + c.wx[j] * c.wy[i]))
+            xz += m * (0.5 * f * (c.wx[i] * wz[j] + c.wx[j] * wz[i]))
+            yz += m * (0.5 * f * (c.wy[i] * wz[j] + c.wy[j] * wz[i]))
+            zz += m * (f * wz[i] * wz[j])
+    det2 = c.d2 * c.d2 * z2
+    return xx, xy, xz, yy, yz, zz, ~(det2 > 1e-24 * lprod)
+
+
 def _full_covariance_chunk(pts: FloatArray, geometry: Geometry, lam: FloatArray,
                            out: FloatArray) -> NDArray[np.bool_]:
     """Fill ``out`` (n,3,3) with U^-1 (C Lambda C^T) U^-T for a full Lambda; singular mask."""
@@ -601,6 +691,15 @@ class KinematicsModel:
                          float(c.alpha[i]), float(c.beta[i]), float(c.gamma[i])))
         self._legs = tuple(legs)
         self._d2 = float(c.d2)
+        # full Lambda_p: its (9, 9) form over (a_i, b_i, o_i), the same for every sample
+        self.machine_cov = machine_covariance(geometry, lam)
+        lm = self.machine_cov
+        self._full_blocks = tuple(
+            (i, j, 1.0 if i == j else 2.0,
+             tuple(float(v) for v in lm[3 * i:3 * i + 3, 3 * j:3 * j + 3].reshape(-1)))
+            for i in range(3) for j in range(i, 3))
+        self._w = tuple((float(c.wx[i]), float(c.wy[i]), float(c.alpha[i]), float(c.beta[i]),
+                         float(c.gamma[i]), float(c.a[i]), float(c.b[i])) for i in range(3))
         self._kernel: _DiagonalKernel | None = None  # scratch of solve_into, made on first use
 
     # ------------------------------------------------------------------ batch
@@ -639,8 +738,15 @@ class KinematicsModel:
                     bad[s:e] = _diagonal_covariance_chunk(pts[s:e], self._consts, self._var,
                                                           cov[s:e])
                 else:
-                    bad[s:e] = _full_covariance_chunk(pts[s:e], self.geometry, self.param_cov,
-                                                      cov[s:e])
+                    xx, xy, xz, yy, yz, zz, bad[s:e] = _full_terms(pts[s:e], self._consts,
+                                                                   self.machine_cov)
+                    blk = cov[s:e]
+                    blk[:, 0, 0] = xx
+                    blk[:, 0, 1] = blk[:, 1, 0] = xy
+                    blk[:, 0, 2] = blk[:, 2, 0] = xz
+                    blk[:, 1, 1] = yy
+                    blk[:, 1, 2] = blk[:, 2, 1] = yz
+                    blk[:, 2, 2] = zz
         return cov, bad
 
     def solve(self, legs: Any) -> tuple[FloatArray, FloatArray, NDArray[np.int8]]:
@@ -743,16 +849,18 @@ class KinematicsModel:
                     self._kernel.run(phys, points_out[s:e], cov_out[s:e], valid,
                                      singular[s:e])
             else:
-                _forward_block(phys, self.a, self.b, points_out[s:e], valid)
+                pts = points_out[s:e]
+                _forward_block(phys, self.a, self.b, pts, valid)
+                if not bool(valid.all()):
+                    pts = np.where(valid[:, None], pts, (0.0, 0.0, 1.0))
+                with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+                    terms = _full_terms(pts, self._consts, self.machine_cov)
+                co = cov_out[s:e]
+                for j in range(6):
+                    co[:, j] = terms[j]
+                singular[s:e] = terms[6]
             st[pre_ok & ~valid] = _INCONSISTENT
         ok = status == _OK
-        if not self.diagonal:
-            pts = points_out if bool(ok.all()) else np.where(ok[:, None], points_out,
-                                                             (0.0, 0.0, 1.0))
-            cov, singular = self.covariance(pts)
-            cov_out[:, 0:3] = cov[:, 0, :]
-            cov_out[:, 3:5] = cov[:, 1, 1:]
-            cov_out[:, 5] = cov[:, 2, 2]
         status[ok & singular] = _SINGULAR
         bad = status != _OK
         if bad.any():
@@ -788,14 +896,6 @@ class KinematicsModel:
         lo, hi = self.lo, self.hi
         if not (lo <= p1 <= hi and lo <= p2 <= hi and lo <= p3 <= hi):
             return _OUT_OF_RANGE, nan3, nan6
-        if not self.diagonal:
-            pts, cov, st = self.solve(np.array([[l1, l2, l3]]))
-            if st[0]:
-                return int(st[0]), nan3, nan6
-            c = cov[0]
-            return 0, (float(pts[0, 0]), float(pts[0, 1]), float(pts[0, 2])), (
-                float(c[0, 0]), float(c[0, 1]), float(c[0, 2]), float(c[1, 1]),
-                float(c[1, 2]), float(c[2, 2]))
         m00, m01, m10, m11, det, k2, k3, (a1, a2, a3), (b1, b2, b3) = self._fwd
         r0 = (p1 - p2) * (p1 + p2) + k2
         r1 = (p1 - p3) * (p1 + p3) + k3
@@ -807,6 +907,8 @@ class KinematicsModel:
         if not (rad > 0.0 and math.isfinite(rad) and math.isfinite(x) and math.isfinite(y)):
             return _INCONSISTENT, nan3, nan6
         z = math.sqrt(rad)
+        if not self.diagonal:
+            return self._full_one(x, y, z)
         z2 = z * z
         inv = 1.0 / (self._d2 * z)
         xx = xy = yy = xz = yz = zz = 0.0
@@ -831,4 +933,42 @@ class KinematicsModel:
             zz += d * wz
         if not (self._d2 * self._d2 * z2 > 1e-24 * lprod):
             return _SINGULAR, nan3, nan6
+        return 0, (x, y, z), (xx, xy, xz, yy, yz, zz)
+
+    def _full_one(self, x: float, y: float, z: float
+                  ) -> tuple[int, tuple[float, float, float],
+                             tuple[float, float, float, float, float, float]]:
+        """Covariance of one point for a full Lambda_p, Python floats (see :func:`_full_terms`)."""
+        z2 = z * z
+        inv = 1.0 / (self._d2 * z)
+        q = []
+        wz = []
+        lprod = 1.0
+        for _wx, _wy, al, be, ga, ai, bi in self._w:
+            ux = x - ai
+            uy = y - bi
+            l2 = ux * ux + uy * uy + z2
+            lprod *= l2
+            q.append((ux, uy, math.sqrt(l2)))
+            wz.append((x * al + y * be + ga) * inv)
+        if not (self._d2 * self._d2 * z2 > 1e-24 * lprod):
+            return _SINGULAR, (math.nan,) * 3, (math.nan,) * 6
+        w = self._w
+        xx = xy = yy = xz = yz = zz = 0.0
+        for i, j, f, (b00, b01, b02, b10, b11, b12, b20, b21, b22) in self._full_blocks:
+            qi0, qi1, qi2 = q[i]
+            qj0, qj1, qj2 = q[j]
+            m = (qi0 * (b00 * qj0 + b01 * qj1 + b02 * qj2)
+                 + qi1 * (b10 * qj0 + b11 * qj1 + b12 * qj2)
+                 + qi2 * (b20 * qj0 + b21 * qj1 + b22 * qj2)) * f
+            wxi, wyi = w[i][0], w[i][1]
+            wxj, wyj = w[j][0], w[j][1]
+            wzi, wzj = wz[i], wz[j]
+            xx += m * wxi * wxj
+            yy += m * wyi * wyj
+            zz += m * wzi * wzj
+            h = 0.5 * m
+            xy += h * (wxi * wyj + wxj * wyi)
+            xz += h * (wxi * wzj + wxj * wzi)
+            yz += h * (wyi * wzj + wyj * wzi)
         return 0, (x, y, z), (xx, xy, xz, yy, yz, zz)

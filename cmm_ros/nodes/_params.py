@@ -82,14 +82,16 @@ class ParamSpec:
         if self.choices is not None and value not in self.choices:
             raise ParameterError(f'{self.name} must be one of {list(self.choices)}, '
                                  f'got {value!r}')
-        if self.low is None or self.high is None or isinstance(value, (str, bool)):
+        if self.low is None or self.high is None or isinstance(value, (str, bool)) \
+                or value is None:
             return
-        items = list(value) if isinstance(self.default, list) else [value]
+        array = isinstance(self.default, list) or self.default is None
+        items = list(value) if array else [value]
         if isinstance(self.default, list) and len(items) != len(self.default):
             raise ParameterError(f'{self.name} must have {len(self.default)} values, '
                                  f'got {len(items)}')
         for i, v in enumerate(items):
-            where = f'{self.name}[{i}]' if isinstance(self.default, list) else self.name
+            where = f'{self.name}[{i}]' if array else self.name
             if not (math.isfinite(v) and self.low <= v <= self.high):
                 raise ParameterError(f'{where} must be in [{self.low!r}, {self.high!r}]'
                                      f'{" " + self.unit if self.unit else ""}, got {v!r}')
@@ -134,11 +136,18 @@ def shared_specs(base: Geometry) -> list[ParamSpec]:
                   0.0, 0.1),
         ParamSpec('tolerance.frame_angle', t['frame_angle'], 'tolerance of thf_i', 'rad',
                   0.0, 0.1),
-        ParamSpec('tolerance.convention', 'normal',
-                  'tolerance to sigma: normal (sigma = eps / k) or rectangular (eps / sqrt 3)',
+        ParamSpec('tolerance.convention', 'rectangular',
+                  'tolerance to sigma: rectangular (sigma = eps / sqrt 3, GUM 4.3.7: a machine '
+                  'built anywhere within +-eps; the live default, chosen by the coverage test) '
+                  'or normal (sigma = eps / k, the source: k = 3)',
                   choices=('normal', 'rectangular')),
         ParamSpec('tolerance.coverage_factor', 3.0, 'k of the normal convention', '',
                   1e-3, 100.0),
+        ParamSpec('tolerance.covariance', None,
+                  'full 15 x 15 parameter covariance, 225 values row-major in canonical order '
+                  '(l1..3 Rp1..3 Rf1..3 thp1..3 thf1..3; m^2, m rad, rad^2), e.g. written by '
+                  'cmm calibrate; when set it replaces the tolerances\' diagonal covariance. '
+                  'Must be finite, symmetric, positive semi-definite', '', -1.0, 1.0),
     ]
     return geometry_specs('geometry.', base, 'nominal geometry') + tol
 
@@ -194,8 +203,10 @@ class NodeParameters:
         node.add_post_set_parameters_callback(self._post_set)
 
     def _declare(self, spec: ParamSpec) -> None:
+        # default None: a statically typed double array that may stay unset
+        default = Parameter.Type.DOUBLE_ARRAY if spec.default is None else spec.default
         try:
-            param = self._node.declare_parameter(spec.name, spec.default, spec.descriptor())
+            param = self._node.declare_parameter(spec.name, default, spec.descriptor())
         except ParameterException as exc:
             raise ParameterError(f'{spec.name}: {exc}') from None
         self.values[spec.name] = _plain(param.value)
