@@ -86,6 +86,7 @@ __all__ = [
     'simulate_probing',
     'dwell_means',
     'identify',
+    'prior_machine_covariance',
     'singular_value_report',
     'initial_poses',
     'virtual_machine',
@@ -102,6 +103,10 @@ MACHINE_PARAMETER_NAMES: tuple[str, ...] = (
 DATUM = ('inner constraints relative to the nominal geometry: sum(da_i) = 0, '
          'sum(db_i) = 0, sum(a0_i db_i - b0_i da_i) = 0 (centroid and mean orientation '
          'of the joint-offset triangle kept nominal)')
+
+PRIOR_TEXT = ('no datum: MAP with the tolerance prior m ~ N(m_nominal, T Lambda_p T^T); '
+              'the gauge directions (x/y translation, z rotation of the frame) keep their '
+              'prior uncertainty')
 
 MAPPING = ('Rp_i, thp_i kept nominal; f_i = (a_i, b_i) + Rp_i (cos thp_i, sin thp_i), '
            'Rf_i = |f_i|, thf_i = atan2(f_iy, f_ix); leg_offset_i = o_i')
@@ -494,6 +499,7 @@ class CalibrationResult:
     nfev: int
     status: str
     initial_residual_rms: float
+    method: str = 'datum'
 
     @property
     def sigma(self) -> FloatArray:
@@ -511,7 +517,8 @@ class CalibrationResult:
             'covariance': self.covariance,
             'canonical_parameters': list(_canonical_names()),
             'covariance_canonical': self.covariance_canonical,
-            'datum': DATUM, 'mapping': MAPPING,
+            'method': self.method,
+            'datum': DATUM if self.method == 'datum' else PRIOR_TEXT, 'mapping': MAPPING,
             'identifiability': {'without_datum': self.svd_full, 'with_datum': self.svd_datum},
             'residual_rms': self.residual_rms,
             'predicted_residual_rms': self.predicted_residual_rms,
@@ -555,8 +562,29 @@ def initial_poses(data: ProbingData, artifact: Artifact, nominal: Geometry) -> F
     return np.concatenate([rots.reshape(-1, 9), trans], axis=1)
 
 
+def prior_machine_covariance(nominal: Geometry, param_cov: Any) -> FloatArray:
+    """(9, 9) prior covariance of ``m = (a1 a2 a3 b1 b2 b3 o1 o2 o3)`` from a 15-parameter one.
+
+    First order: ``T Lambda_p T^T`` with ``T = dm/dp`` at the nominal geometry
+    (:func:`cmm_ros.core.errormodel.machine_covariance`, reordered).
+    """
+    from .errormodel import machine_covariance
+    lb = machine_covariance(nominal, param_cov)          # a1 b1 o1 a2 b2 o2 a3 b3 o3
+    perm = np.array([0, 3, 6, 1, 4, 7, 2, 5, 8])         # machine order -> leg-block order
+    return np.asarray(lb[np.ix_(perm, perm)])
+
+
+def _whitener(cov: FloatArray) -> FloatArray:
+    """W with W cov W^T = I (eigenvalues floored at 1e-12 of the largest: hard constraints)."""
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    if not np.isfinite(w).all() or w[-1] <= 0:
+        raise CalibrationError('the prior covariance must be finite and not zero')
+    w = np.maximum(w, 1e-12 * w[-1])
+    return np.asarray((v / np.sqrt(w)).T)
+
+
 def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
-             rtol: float = 1e-8) -> CalibrationResult:
+             rtol: float = 1e-8, prior: Any | None = None) -> CalibrationResult:
     """Identify the machine parameters and the artifact placements (see module docstring).
 
     Parameters
@@ -565,9 +593,18 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
     artifact : Artifact
         Calibrated centres and their standard uncertainty.
     nominal : Geometry
-        Starting point, datum reference and source of Rp, thp, l_min, l_max.
+        Starting point, datum reference (or prior mean) and source of Rp, thp, l_min, l_max.
     rtol : float
         Relative singular-value threshold of the rank test.
+    prior : (15,) or (15, 15) array_like, optional
+        Covariance of the nominal's canonical parameters (the tolerance prior, e.g.
+        ``CmmConfig.parameter_covariance``). Given, the fit is the **MAP** estimate
+        (regularised least squares) of all nine machine numbers with the prior
+        ``m ~ N(m_nominal, T prior T^T)``, no datum needed: directions the artifact
+        cannot see (the three gauge motions) keep their prior uncertainty, weakly seen
+        ones (common leg offsets ~ z, the near-translations in x and y) cannot end
+        worse than the prior, and the covariance is the posterior one. Without it, the
+        inner-constraint datum fit (the three gauge directions get zero variance).
 
     Returns
     -------
@@ -586,23 +623,31 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
     prob = _Problem(data, artifact, r0)
     k = prob.K
     m0 = machine_vector(nominal)
-    nb = datum_basis(m0)
+    if prior is None:
+        nb = datum_basis(m0)
+        wp = np.zeros((0, 6))
+    else:
+        nb = np.eye(9)                               # all nine numbers, no datum
+        wp = _whitener(prior_machine_covariance(nominal, prior))   # (9, 9) prior rows
+    nq = nb.shape[1]
     w = 1.0 / np.sqrt(data.sigma.reshape(-1) ** 2 + artifact.uncertainty ** 2)
 
     def unpack(p: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return m0 + nb @ p[:6], p[6:].reshape(k, 6)
+        return m0 + nb @ p[:nq], p[nq:].reshape(k, 6)
 
     def fun(p: FloatArray) -> FloatArray:
         m, poses = unpack(p)
-        return np.asarray(prob.residuals(m, poses).reshape(-1) * w)
+        return np.concatenate([prob.residuals(m, poses).reshape(-1) * w, wp @ p[:nq]])
 
     def jac(p: FloatArray) -> FloatArray:
         m, poses = unpack(p)
         jm, jp, _ = prob.jacobian(m, poses)
-        return np.asarray(np.concatenate([jm @ nb, jp], axis=1) * w[:, None])
+        jdat = np.concatenate([jm @ nb, jp], axis=1) * w[:, None]
+        jpri = np.concatenate([wp, np.zeros((wp.shape[0], 6 * k))], axis=1)
+        return np.concatenate([jdat, jpri], axis=0)
 
-    p0 = np.concatenate([np.zeros(6), np.concatenate([np.zeros((k, 3)), init[:, 9:]],
-                                                      axis=1).reshape(-1)])
+    p0 = np.concatenate([np.zeros(nq), np.concatenate([np.zeros((k, 3)), init[:, 9:]],
+                                                       axis=1).reshape(-1)])
     initial_rms = float(np.sqrt(np.mean(prob.residuals(*unpack(p0)) ** 2)))
     sol = least_squares(fun, p0, jac=jac, method='trf', x_scale='jac',
                         ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=200)
@@ -618,29 +663,35 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
     full = np.concatenate([jm, jp * pose_scale], axis=1) * w[:, None]
     svd_full = singular_value_report(full, list(MACHINE_PARAMETER_NAMES) + pose_names, rtol=rtol)
     jd = np.concatenate([jm @ nb, jp], axis=1) * w[:, None]
+    jpri = np.concatenate([wp, np.zeros((wp.shape[0], 6 * k))], axis=1)
+    qnames = ([f'q{i + 1}' for i in range(6)] if prior is None
+              else list(MACHINE_PARAMETER_NAMES))
     svd_datum = singular_value_report(
-        np.concatenate([jm @ nb, jp * pose_scale], axis=1) * w[:, None],
-        [f'q{i + 1}' for i in range(6)] + pose_names, rtol=rtol)
+        np.concatenate([np.concatenate([jm @ nb, jp * pose_scale], axis=1) * w[:, None],
+                        jpri * np.r_[np.ones(nq), 1.0 / pose_scale]], axis=0),
+        qnames + pose_names, rtol=rtol)
     if svd_datum['rank'] < svd_datum['n_unknowns']:
         raise CalibrationError(
-            f'the identification is rank-deficient even with the datum (rank '
+            f'the identification is rank-deficient even with the '
+            f"{'datum' if prior is None else 'prior'} (rank "
             f"{svd_datum['rank']} of {svd_datum['n_unknowns']}); probe more placements/"
             'spheres')
 
-    # sandwich covariance: reading noise + artifact calibration uncertainty
-    a_inv = np.linalg.inv(jd.T @ jd)
+    # sandwich covariance: reading noise + artifact calibration uncertainty (+ the prior,
+    # whose whitened residuals have unit covariance)
+    a_inv = np.linalg.inv(jd.T @ jd + jpri.T @ jpri)
     jcw = jc * w[:, None]
     noise_w = (data.sigma.reshape(-1) * w) ** 2
-    meat = (jd * noise_w[:, None]).T @ jd
+    meat = (jd * noise_w[:, None]).T @ jd + jpri.T @ jpri
     g = jd.T @ jcw
     meat += artifact.uncertainty ** 2 * (g @ g.T)
     cov_p = a_inv @ meat @ a_inv
-    cov_m = nb @ cov_p[:6, :6] @ nb.T
+    cov_m = nb @ cov_p[:nq, :nq] @ nb.T
     t15 = _machine_to_canonical(nominal, m)
     cov15 = t15 @ cov_m @ t15.T
 
     # predicted residual scatter: (I - H) Sigma (I - H)^T, unweighted units
-    h = jd @ a_inv @ jd.T
+    h = jd @ a_inv @ jd.T   # data rows of the hat matrix (with the prior: shrunk)
     sig_w = np.diag(noise_w) + artifact.uncertainty ** 2 * (jcw @ jcw.T)
     ih = np.eye(h.shape[0]) - h
     res_cov_w = ih @ sig_w @ ih.T
@@ -664,7 +715,8 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
         residual_rms=float(np.sqrt(np.mean(res ** 2))), predicted_residual_rms=predicted,
         svd_full=svd_full, svd_datum=svd_datum, n_targets=int(res.shape[0]),
         source=data.source, artifact=artifact.name, nfev=int(sol.nfev),
-        status=str(sol.message), initial_residual_rms=initial_rms)
+        status=str(sol.message), initial_residual_rms=initial_rms,
+        method='datum' if prior is None else 'map')
 
 
 # ------------------------------------------------------------- virtual machine
