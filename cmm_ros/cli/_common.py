@@ -42,9 +42,16 @@ def add_output_arguments(parser: argparse.ArgumentParser, plot: bool = True) -> 
         parser.add_argument('--plot', type=Path, metavar='FILE.png', help='write a figure')
 
 
-def config_from_args(args: argparse.Namespace) -> CmmConfig:
-    """The configuration selected by :func:`add_config_arguments` options."""
+def config_from_args(args: argparse.Namespace, *, live: bool = False) -> CmmConfig:
+    """The configuration selected by :func:`add_config_arguments` options.
+
+    ``live=True`` (commands of the live stack: session, calibrate, coverage): without
+    ``--config`` the convention is the live stack's, rectangular (as ``config/cmm.yaml``);
+    otherwise the source's eps = 3 sigma. ``--k`` / ``--rectangular`` override both.
+    """
     cfg = load_config(getattr(args, 'config', None), preset_name=getattr(args, 'preset', None))
+    if live and getattr(args, 'config', None) is None:
+        cfg = cfg.with_convention('rectangular')
     k = getattr(args, 'coverage_factor', None)
     rect = getattr(args, 'rectangular', False)
     if k is not None or rect:

@@ -45,6 +45,7 @@ from ..core.calibration import (
     DATUM,
     MACHINE_PARAMETER_NAMES,
     MAPPING,
+    PRIOR_TEXT,
     STREAM_ACCEPTANCE,
     STREAM_PROBING,
     STREAM_VALIDATION,
@@ -53,6 +54,7 @@ from ..core.calibration import (
     ProbingData,
     dwell_means,
     identify,
+    machine_vector,
     simulate_probing,
     virtual_machine,
     virtual_setup,
@@ -95,7 +97,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--validation-artifact', type=Path, default=DEFAULT_VALIDATION,
                    metavar='FILE', help='held-out artifact measured before/after (--simulate)')
     p.add_argument('--out', type=Path, metavar='FILE.yaml',
-                   help='write the calibrated parameters file (and FILE.covariance.yaml)')
+                   help='write the calibrated parameters file (geometry and the full 15x15 '
+                        'posterior covariance as tolerance.covariance; every node and cmm '
+                        'command loads it as it is) and the report FILE.covariance.yaml')
+    p.add_argument('--no-prior', action='store_true',
+                   help='the plain least-squares fit with an inner-constraint datum instead of '
+                        'the MAP fit with the tolerance prior (the default); its covariance '
+                        'has zero variance along the three gauge directions')
     add_config_arguments(p)
     add_output_arguments(p)
     p.set_defaults(func=_calibrate)
@@ -208,14 +216,18 @@ def write_calibration(result: CalibrationResult, config: CmmConfig, out: Path,
     """Write the calibrated parameters file and its covariance companion."""
     from ._common import to_jsonable
     cal = CmmConfig(result.geometry, config.tolerances, config.convention,
-                    config.coverage_factor)
+                    config.coverage_factor, result.covariance_canonical)
     cov_file = covariance_path(out)
+    fit = ('MAP fit with the tolerance prior' if result.method == 'map'
+           else 'least squares with an inner-constraint datum (no prior)')
     header = (f'# Calibrated cmm_ros parameters (cmm calibrate, {result.source}).\n'
-              f'# Geometry identified against artifact {result.artifact!r}; use as --config '
-              'or --params-file.\n'
-              '# Tolerances are those of the input configuration (build tolerances and the\n'
-              f'# interferometer); the calibrated parameter covariance is in {cov_file.name}.\n'
-              f'# Mapping: {MAPPING}.\n')
+              f'# Geometry identified against artifact {result.artifact!r} ({fit}); use as\n'
+              '# --config or --params-file.\n'
+              '# tolerance.covariance: the 15x15 parameter covariance after calibration\n'
+              '# (row-major, canonical order l1..3 Rp1..3 Rf1..3 thp1..3 thf1..3; SI), which\n'
+              '# the nodes publish J Lambda J^T from. tolerance.leg..frame_angle are the input\n'
+              '# (build) tolerances, kept for reference and for drawing virtual machines.\n'
+              f'# Report: {cov_file.name}. Mapping: {MAPPING}.\n')
     out.write_text(header + cal.to_yaml())
     doc = {'cmm_calibration': to_jsonable({
         **result.summary(), 'nominal_parameters': config.to_parameters(),
@@ -239,7 +251,7 @@ def _um(x: Any) -> Any:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
+    cfg = config_from_args(args, live=True)
     art = _load_artifact(args.artifact)
     extra: dict[str, Any] = {}
     validation: dict[str, Any] | None = None
@@ -266,7 +278,8 @@ def _calibrate(args: argparse.Namespace) -> int:
         extra['bag'] = {'path': str(args.bag), **data.truth,
                         'simulator': session.get('simulator')}
     try:
-        result = identify(data, art, cfg.geometry)
+        result = identify(data, art, cfg.geometry,
+                          prior=None if args.no_prior else cfg.parameter_covariance)
     except CalibrationError as exc:
         raise CliError(str(exc)) from exc
 
@@ -289,13 +302,14 @@ def _calibrate(args: argparse.Namespace) -> int:
         files = {'parameters': str(args.out), 'covariance': str(cov)}
     if args.plot is not None:
         _plot_calibration(result, args.plot)
-    emit(args, _calibration_text(result, validation, files),
+    emit(args, _calibration_text(result, validation, files,
+                                 None if true is None else machine_vector(true)),
          {**result.summary(), **extra, 'files': files})
     return 0
 
 
 def _calibration_text(res: CalibrationResult, validation: dict[str, Any] | None,
-                      files: dict[str, str]) -> str:
+                      files: dict[str, str], true_m: Any = None) -> str:
     sf, sd = res.svd_full, res.svd_datum
     lines = [f'calibration from {res.source}: {res.n_targets} probed spheres of '
              f'{res.artifact!r} in {len(res.poses)} placements ({res.nfev} evaluations)',
@@ -307,14 +321,22 @@ def _calibration_text(res: CalibrationResult, validation: dict[str, Any] | None,
              "  null space = x/y translation and z rotation of the frame (gauge), e.g. "
              + ', '.join(f'{k} {v:+.2f}' for k, v in list(sf['null_space'][0].items())[:4])
              if sf['null_space'] else '  null space: none',
-             f"  with datum:    rank {sd['rank']} of {sd['n_unknowns']}, condition number "
-             f"{sd['condition']:.4g}",
-             f'  datum: {DATUM}', '']
+             (f"  with datum:    rank {sd['rank']} of {sd['n_unknowns']}, condition number "
+              f"{sd['condition']:.4g}" if res.method == 'datum' else
+              f"  with the tolerance prior (MAP): rank {sd['rank']} of {sd['n_unknowns']}, "
+              f"condition number {sd['condition']:.4g}"),
+             f'  datum: {DATUM}' if res.method == 'datum' else f'  {PRIOR_TEXT}', '']
     dev = res.machine - res.machine_nominal
     rows = [(n, res.machine_nominal[i] * 1e3, res.machine[i] * 1e3, dev[i] * 1e6,
              res.sigma[i] * 1e6) for i, n in enumerate(MACHINE_PARAMETER_NAMES)]
     rows = [(r[0], f'{r[1]:.6f}', f'{r[2]:.6f}', f'{r[3]:+.3f}', f'{r[4]:.3f}') for r in rows]
-    lines.append(make_table(('param', 'nominal mm', 'identified mm', 'dev um', 'u um'), rows))
+    heads: tuple[str, ...] = ('param', 'nominal mm', 'identified mm', 'dev um', 'u um')
+    if true_m is not None:  # simulated: the truth is known
+        tdev = (np.asarray(true_m) - res.machine_nominal) * 1e6
+        rows = [(*r, f'{tdev[i]:+.3f}', f'{dev[i] * 1e6 - tdev[i]:+.3f}')
+                for i, r in enumerate(rows)]
+        heads = (*heads, 'true dev um', 'error um')
+    lines.append(make_table(heads, rows))
     lines += ['', f'residuals (readings): RMS {res.residual_rms * 1e9:.1f} nm observed, '
                   f'{res.predicted_residual_rms * 1e9:.1f} nm predicted '
                   f'(noise + artifact uncertainty); nominal geometry: '

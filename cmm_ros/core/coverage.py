@@ -46,6 +46,9 @@ __all__ = [
     'mahalanobis2',
     'coverage_of_models',
     'coverage_over_machines',
+    'CalibrationCoverage',
+    'calibration_coverage',
+    'ENVELOPE_POINT_NAMES',
 ]
 
 FloatArray = NDArray[np.float64]
@@ -376,3 +379,84 @@ def _result(err: FloatArray, cov: FloatArray, pts: FloatArray, names: tuple[str,
     d2 = mahalanobis2(err, cov)
     sig = np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
     return CoverageResult(pts, tuple(names), d2, err, sig, float(k))
+
+
+@dataclass(frozen=True)
+class CalibrationCoverage:
+    """Coverage before and after calibration on the same seeded virtual machines.
+
+    Attributes
+    ----------
+    seeds : tuple of int
+        Machine seeds (``calibration.virtual_machine``, as ``interferometer_node``).
+    before, after : CoverageResult
+        Nominal configuration vs each machine's own calibrated configuration.
+    method : str
+        ``'map'`` (tolerance prior) or ``'datum'``.
+    """
+
+    seeds: tuple[int, ...]
+    before: CoverageResult
+    after: CoverageResult
+    method: str
+
+
+def calibration_coverage(config: Any, artifact: Any, seeds: Any, points: Any | None = None,
+                         names: tuple[str, ...] | None = None, *, prior: bool = True,
+                         samples: int = 100, noise_sigma: float = 1e-9,
+                         k: float = K95_3D) -> CalibrationCoverage:
+    """Calibrate each seeded virtual machine on its ball plate and measure coverage.
+
+    For each seed S: the machine ``virtual_machine(nominal, tolerances, S)``, the
+    placements of ``virtual_setup(artifact, standard_plate_poses(), S)``, probing with
+    noise stream ``[S, STREAM_PROBING]`` (exactly ``cmm calibrate --simulate --seed S``),
+    :func:`~cmm_ros.core.calibration.identify` (MAP with ``config.parameter_covariance``
+    as prior unless ``prior=False``), then the coverage of the nominal model and of the
+    calibrated one (its geometry and posterior covariance) at ``points``.
+
+    Parameters
+    ----------
+    config : CmmConfig
+        Nominal configuration (geometry, tolerances, convention or covariance).
+    artifact : Artifact
+    seeds : sequence of int
+    points : (P, 3) array_like, m, optional
+        Default: :func:`envelope_points`.
+    prior : bool
+    samples : int
+        Interferometer samples per probed sphere.
+    noise_sigma : float, m
+    k : float
+        Coverage factor of the region.
+    """
+    from .artifact import standard_plate_poses
+    from .calibration import (
+        STREAM_PROBING,
+        identify,
+        simulate_probing,
+        virtual_machine,
+        virtual_setup,
+    )
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ValueError('need at least one seed')
+    if points is None:
+        points = envelope_points()
+        names = ENVELOPE_POINT_NAMES if names is None else names
+    machines: list[Geometry] = []
+    models: list[KinematicsModel] = []
+    method = 'map' if prior else 'datum'
+    for seed in seeds:
+        true = virtual_machine(config.geometry, config.tolerances, seed)
+        poses, centres = virtual_setup(artifact, standard_plate_poses(), seed)
+        data = simulate_probing(artifact, true, poses,
+                                np.random.default_rng([seed, STREAM_PROBING]),
+                                true_centres=centres, samples=samples, noise_sigma=noise_sigma)
+        res = identify(data, artifact, config.geometry,
+                       prior=config.parameter_covariance if prior else None)
+        machines.append(true)
+        models.append(KinematicsModel(res.geometry, res.covariance_canonical, 1e-6))
+    nominal = KinematicsModel(config.geometry, config.parameter_covariance, 1e-6)
+    before = coverage_of_models(nominal, machines, points, names, k=k)
+    after = coverage_of_models(models, machines, points, names, k=k)
+    return CalibrationCoverage(seeds, before, after, method)

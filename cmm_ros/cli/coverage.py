@@ -1,0 +1,132 @@
+"""``cmm coverage``: does the published 95 % region hold the true error?
+
+Over N virtual machines built within tolerance (every deviation uniform in +-eps, as
+``interferometer_node`` draws them) and over M seeded calibrations (``cmm calibrate
+--simulate --seed S`` for S = seed .. seed + M - 1), the fraction of true errors
+(position the node computes minus true position) inside the 3-D 95 % ellipsoid of the
+covariance the node publishes, per point and pooled, with Clopper-Pearson intervals.
+Core: :mod:`cmm_ros.core.coverage`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.coverage import (
+    ENVELOPE_POINT_NAMES,
+    K95_3D,
+    CoverageResult,
+    calibration_coverage,
+    coverage_over_machines,
+    envelope_points,
+)
+from ..core.errormodel import KinematicsModel
+from ._common import CliError, add_config_arguments, config_from_args, emit
+from ._common import table as make_table
+
+DEFAULT_ARTIFACT = Path(__file__).resolve().parents[2] / 'config' / 'artifacts' / \
+    'ball_plate_5x5_20mm.yaml'
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        'coverage', help='fraction of true errors inside the published 95 %% region, before '
+                         'and after calibration',
+        description='N machines drawn uniformly within the tolerances and M seeded ball-plate '
+                    'calibrations; per point (centre, axis and corner points of the 100 mm '
+                    'envelope) and pooled fractions of true errors inside the 3-D 95 %% '
+                    'ellipsoid (k_p = 2.7955) of the published covariance, with '
+                    'Clopper-Pearson 95 %% intervals. Default configuration: the live '
+                    "stack's (design preset, rectangular convention).")
+    p.add_argument('--machines', type=int, default=1000, metavar='N',
+                   help='machines for the uncalibrated coverage (default 1000)')
+    p.add_argument('--calibrations', type=int, default=20, metavar='M',
+                   help='seeded calibrations for the coverage after calibration (default 20; '
+                        '0 = skip)')
+    p.add_argument('--seed', type=int, default=0,
+                   help='seed of the N machines; the calibrations use seeds S .. S+M-1')
+    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE',
+                   help='calibration artifact (default: the 5x5 ball plate)')
+    p.add_argument('--no-prior', action='store_true',
+                   help='calibrate without the tolerance prior (inner-constraint datum)')
+    p.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
+                   help='interferometer noise per reading, m (default 1e-9)')
+    p.add_argument('--centre', type=float, nargs=3, default=(0.0, 0.0, 0.4),
+                   metavar=('X', 'Y', 'Z'), help='envelope centre, m (default 0 0 0.4)')
+    p.add_argument('--half', type=float, default=0.05, help='envelope half edge, m (0.05)')
+    p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
+    add_config_arguments(p)
+    p.set_defaults(func=_coverage)
+
+
+def _rows(res: CoverageResult) -> list[tuple[Any, ...]]:
+    lo, hi = res.per_point_interval()
+    return [(nm, f'{pt[0] * 1e3:.0f} {pt[1] * 1e3:.0f} {pt[2] * 1e3:.0f}', int(n),
+             f'{f * 100:.1f}', f'[{a * 100:.1f}, {b * 100:.1f}]')
+            for nm, pt, n, f, a, b in zip(res.names, res.points, res.n_valid, res.per_point,
+                                          lo, hi, strict=True)]
+
+
+def _pooled(label: str, res: CoverageResult) -> str:
+    lo, hi = res.pooled_interval()
+    e, s = res.rms_error * 1e6, res.rms_sigma * 1e6
+    return (f'{label}: pooled {res.pooled * 100:.1f} % [{lo * 100:.1f}, {hi * 100:.1f}] of '
+            f'{int(res.n_valid.sum())}; RMS true error x/y/z {e[0]:.2f}/{e[1]:.2f}/{e[2]:.2f} '
+            f'um, RMS published sigma {s[0]:.2f}/{s[1]:.2f}/{s[2]:.2f} um')
+
+
+def _coverage(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args, live=True)
+    if args.machines < 1:
+        raise CliError(f'--machines must be >= 1, got {args.machines}')
+    if args.calibrations < 0:
+        raise CliError(f'--calibrations must be >= 0, got {args.calibrations}')
+    if args.seed < 0:
+        raise CliError(f'--seed must be >= 0, got {args.seed}')
+    if not (np.isfinite(args.noise) and args.noise >= 0):
+        raise CliError(f'--noise must be finite and >= 0 m, got {args.noise}')
+    pts = envelope_points(args.centre, args.half)
+    model = KinematicsModel(cfg.geometry, cfg.parameter_covariance, 1e-6)
+    rng = np.random.default_rng([args.seed, 7])
+    before = coverage_over_machines(model, cfg.geometry, cfg.tolerances, args.machines, rng,
+                                    pts, ENVELOPE_POINT_NAMES, noise_sigma=args.noise)
+    lines = [f'coverage of the published 95 % region (3-D ellipsoid, k_p = {K95_3D:.4f}), '
+             f'geometry {cfg.geometry.name}, published covariance: {cfg.convention_text}',
+             f'true error = position computed from the leg readings with the configured '
+             f'geometry - true position; machines uniform within +-eps; noise '
+             f'{args.noise * 1e9:g} nm per reading', '',
+             f'before calibration, {args.machines} machines (seed {args.seed}):',
+             make_table(('point', 'x y z mm', 'n', 'inside %', 'Clopper-Pearson 95 %'),
+                        _rows(before)),
+             _pooled('  all points', before)]
+    data: dict[str, Any] = {'config': cfg.convention_text, 'k': K95_3D,
+                            'before': before.summary()}
+    if args.calibrations:
+        from ..core.artifact import ArtifactError, load_artifact
+        try:
+            art = load_artifact(args.artifact)
+        except ArtifactError as exc:
+            raise CliError(str(exc)) from exc
+        cal = calibration_coverage(cfg, art, range(args.seed, args.seed + args.calibrations),
+                                   pts, ENVELOPE_POINT_NAMES, prior=not args.no_prior,
+                                   noise_sigma=args.noise)
+        how = 'MAP with the tolerance prior' if cal.method == 'map' else 'datum fit, no prior'
+        lines += ['', f'after calibration ({how}; artifact {art.name}), {args.calibrations} '
+                      f'machines, seeds {args.seed}..{args.seed + args.calibrations - 1} '
+                      f'(= cmm calibrate --simulate --seed S):',
+                  make_table(('point', 'x y z mm', 'n', 'inside %', 'Clopper-Pearson 95 %'),
+                             _rows(cal.after)),
+                  _pooled('  after, all points', cal.after),
+                  _pooled('  the same machines before', cal.before)]
+        data['after'] = cal.after.summary()
+        data['before_same_machines'] = cal.before.summary()
+        data['calibration_seeds'] = list(cal.seeds)
+        data['method'] = cal.method
+    lines += ['', 'Per-point intervals are exact (independent machines); the pooled interval '
+                  'treats the points of one machine as independent, which they are not.']
+    emit(args, '\n'.join(lines), data)
+    return 0
