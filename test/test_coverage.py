@@ -1,0 +1,340 @@
+"""Coverage of the published uncertainty (issue 12): core, calibration and the real node.
+
+"True error" = position the node computes from the leg readings with its configured
+geometry - true probe position, on machines whose deviations are uniform within +-eps
+(as interferometer_node's simulator draws them). The published 95 % region is the 3-D
+ellipsoid of the 3x3 block of probe/pose with k_p = sqrt(chi2_3^-1(0.95)) = 2.7955.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import CONFIG, REPO, wait_for
+from scipy.stats import binomtest, chi2
+
+from cmm_ros.core.artifact import load_artifact, standard_plate_poses
+from cmm_ros.core.calibration import (
+    STREAM_PROBING,
+    identify,
+    simulate_probing,
+    virtual_machine,
+    virtual_setup,
+)
+from cmm_ros.core.config import CmmConfig, load_config
+from cmm_ros.core.coverage import (
+    K95_3D,
+    calibration_coverage,
+    clopper_pearson,
+    coverage_of_models,
+    coverage_over_machines,
+    draw_deviations,
+    envelope_points,
+    machine_offsets,
+    mahalanobis2,
+    true_errors,
+)
+from cmm_ros.core.errormodel import KinematicsModel, output_covariance
+from cmm_ros.core.kinematics import forward, inverse
+from cmm_ros.core.simulator import draw_true_geometry
+
+PLATE = load_artifact(REPO / 'config' / 'artifacts' / 'ball_plate_5x5_20mm.yaml')
+LIVE = CmmConfig(convention='rectangular')
+SOURCE = CmmConfig()  # eps = 3 sigma
+POINTS = envelope_points()
+
+
+def test_k95_is_the_chi2_quantile_and_envelope_points() -> None:
+    assert K95_3D ** 2 == pytest.approx(chi2.ppf(0.95, 3), rel=1e-12)
+    assert POINTS.shape == (15, 3)
+    np.testing.assert_allclose(POINTS[0], [0, 0, 0.4])
+    corners = {tuple(np.round(p * 1e3).astype(int).tolist()) for p in POINTS[7:]}
+    assert corners == {(sx * 50, sy * 50, 400 + sz * 50)
+                       for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)}
+
+
+def test_clopper_pearson_matches_scipy_and_edges() -> None:
+    for k, n in ((0, 20), (19, 20), (20, 20), (958, 1000), (5, 10)):
+        lo, hi = clopper_pearson(k, n)
+        ci = binomtest(k, n).proportion_ci(0.95, method='exact')
+        assert float(lo) == pytest.approx(ci.low, abs=1e-12)
+        assert float(hi) == pytest.approx(ci.high, abs=1e-12)
+    with pytest.raises(ValueError, match='0 <= k <= n'):
+        clopper_pearson(3, 2)
+
+
+def test_true_error_is_the_simulator_machine_read_by_the_node() -> None:
+    """The vectorised path equals draw_true_geometry + inverse + forward, machine by machine."""
+    model = KinematicsModel(LIVE.geometry, LIVE.parameter_covariance)
+    for seed in (0, 1, 2):
+        true = draw_true_geometry(LIVE.geometry, LIVE.tolerances, np.random.default_rng(seed))
+        a, b = true.joint_offsets()
+        err, computed, cov = true_errors(model, a[None], b[None],
+                                         np.asarray(true.leg_offset)[None], POINTS)
+        legs = inverse(POINTS, true)                       # what the interferometer reads
+        np.testing.assert_allclose(computed[0], forward(legs, LIVE.geometry), atol=1e-12)
+        np.testing.assert_allclose(err[0], computed[0] - POINTS, atol=0)
+        np.testing.assert_allclose(cov[0], output_covariance(computed[0], LIVE.geometry,
+                                                             LIVE.parameter_covariance),
+                                   rtol=1e-10)
+    # the vectorised draw: every deviation within +-eps, leg entries are the offsets
+    d = draw_deviations(LIVE.tolerances, 2000, np.random.default_rng(3))
+    assert np.all(np.abs(d) <= LIVE.tolerances.eps)
+    assert np.all(np.abs(d).max(axis=0) > 0.99 * LIVE.tolerances.eps)
+    _, _, o = machine_offsets(LIVE.geometry, d)
+    np.testing.assert_array_equal(o, d[:, :3])
+
+
+def test_mahalanobis_of_a_known_case() -> None:
+    cov = np.diag([1.0, 4.0, 9.0])
+    assert float(mahalanobis2([1.0, 2.0, 3.0], cov)) == pytest.approx(3.0)
+
+
+def test_rectangular_default_covers_and_source_convention_does_not() -> None:
+    """>= 1000 machines over centre, axis and corner points: pooled in 93-98 %."""
+    live = coverage_over_machines(KinematicsModel(LIVE.geometry, LIVE.parameter_covariance),
+                                  LIVE.geometry, LIVE.tolerances, 2000,
+                                  np.random.default_rng(12))
+    assert 0.93 <= live.pooled <= 0.98, live.pooled
+    lo, hi = live.per_point_interval()
+    assert np.all(hi >= 0.93) and np.all(lo <= 0.98)          # every point consistent too
+    src = coverage_over_machines(KinematicsModel(SOURCE.geometry, SOURCE.parameter_covariance),
+                                 SOURCE.geometry, SOURCE.tolerances, 2000,
+                                 np.random.default_rng(12))
+    assert src.pooled < 0.6                                    # the issue's 51.7 %
+    # the same machines: only the published covariance differs
+    np.testing.assert_array_equal(live.errors, src.errors)
+    # the published rectangular sigma is the spread of the true errors (first order)
+    np.testing.assert_allclose(live.rms_sigma, live.rms_error, rtol=0.06)
+
+
+def test_config_file_is_the_live_default() -> None:
+    cfg = load_config(CONFIG)
+    assert cfg.convention == 'rectangular'
+    np.testing.assert_array_equal(cfg.parameter_covariance, LIVE.parameter_covariance)
+
+
+def _calibrated(seed: int, prior: bool = True):
+    true = virtual_machine(LIVE.geometry, LIVE.tolerances, seed)
+    poses, centres = virtual_setup(PLATE, standard_plate_poses(), seed)
+    data = simulate_probing(PLATE, true, poses, np.random.default_rng([seed, STREAM_PROBING]),
+                            true_centres=centres)
+    res = identify(data, PLATE, LIVE.geometry,
+                   prior=LIVE.parameter_covariance if prior else None)
+    return true, res
+
+
+def test_map_calibration_improves_every_axis_and_covers_over_20_seeds() -> None:
+    cal = calibration_coverage(LIVE, PLATE, range(20))
+    assert cal.method == 'map'
+    assert cal.after.pooled >= 0.93, cal.after.pooled
+    assert np.all(cal.after.rms_error < cal.before.rms_error), (cal.after.rms_error,
+                                                                cal.before.rms_error)
+    # the posterior is tighter than the prior on every axis, and honest about it
+    assert np.all(cal.after.rms_sigma < cal.before.rms_sigma)
+    # without the prior the weakly determined combinations end worse than before
+    # (the issue's 2.7/3.4/1.7 um): that is what the prior is for
+    nodatum = calibration_coverage(LIVE, PLATE, range(20), prior=False)
+    assert np.any(nodatum.after.rms_error > cal.before.rms_error)
+
+
+def test_map_leg_offsets_stay_within_their_prior() -> None:
+    """Datum fit: offsets off by several um though the truth is within +-1 um; MAP: not."""
+    worst_map, worst_datum = 0.0, 0.0
+    for seed in range(5):
+        true, res = _calibrated(seed)
+        _, res0 = _calibrated(seed, prior=False)
+        truth = np.asarray(true.leg_offset)
+        worst_map = max(worst_map, float(np.max(np.abs(res.machine[6:] - truth))))
+        worst_datum = max(worst_datum, float(np.max(np.abs(res0.machine[6:] - truth))))
+        assert res.method == 'map' and res.svd_datum['rank'] == res.svd_datum['n_unknowns']
+        cov = res.covariance_canonical
+        np.testing.assert_allclose(cov, cov.T, rtol=0, atol=1e-30)
+        assert np.linalg.eigvalsh(cov).min() > -1e-12 * np.abs(cov).max()
+    assert worst_map < 2e-6 < worst_datum, (worst_map, worst_datum)
+
+
+def test_calibrated_parameters_file_round_trip(tmp_path: Path) -> None:
+    """cmm calibrate --out F.yaml: geometry + full covariance, loaded as it is."""
+    out = tmp_path / 'F.yaml'
+    r = subprocess.run([str(Path(sys.executable).parent / 'cmm'), 'calibrate', '--simulate',
+                        '--seed', '3', '--out', str(out), '--json'],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    cfg = load_config(out)
+    true, res = _calibrated(3)
+    assert cfg.covariance is not None
+    np.testing.assert_allclose(cfg.parameter_covariance, res.covariance_canonical, rtol=1e-12,
+                               atol=1e-30)
+    np.testing.assert_allclose(cfg.geometry.frame_radius, res.geometry.frame_radius, atol=0)
+    assert report['simulator']['true_geometry'] == true.to_dict()
+    side = (tmp_path / 'F.covariance.yaml').read_text()
+    assert 'true_geometry' in side and 'leg_offset' in side
+
+
+# ------------------------------------------------------------------- the real node
+rclpy = pytest.importorskip('rclpy')
+
+
+def _legs(nominal, tolerances, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    a, b, o = machine_offsets(nominal, draw_deviations(tolerances, n, np.random.default_rng(seed)))
+    ux = POINTS[None, :, 0:1] - a[:, None, :]
+    uy = POINTS[None, :, 1:2] - b[:, None, :]
+    legs = np.sqrt(ux * ux + uy * uy + POINTS[None, :, 2:3] ** 2) - o[:, None, :]
+    truth = np.broadcast_to(POINTS, legs.shape)
+    return legs.reshape(-1, 3), truth.reshape(-1, 3)
+
+
+def _through_node(probe, legs: np.ndarray, namespace: str = ''):
+    """Publish leg readings on joint_states, collect probe/pose: (points, covariances)."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from sensor_msgs.msg import JointState
+
+    from cmm_ros.nodes._messages import covariance_from_pose, joint_state
+    from cmm_ros.nodes._qos import data_qos
+    node, spin = probe
+    got: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def on_pose(msg) -> None:
+        p = msg.pose.pose.position
+        got[msg.header.stamp.nanosec] = (np.array([p.x, p.y, p.z]), covariance_from_pose(msg))
+    sub = node.create_subscription(PoseWithCovarianceStamped, f'{namespace}probe/pose',
+                                   on_pose, data_qos())
+    pub = node.create_publisher(JointState, f'{namespace}joint_states', data_qos())
+    wait_for(lambda: pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0,
+             30.0, spin, 'kinematics_node matched')
+    n = legs.shape[0]
+    for s in range(0, n, 400):   # within the RELIABLE depth (1000), waiting per batch
+        for i in range(s, min(s + 400, n)):
+            pub.publish(joint_state(i + 1, legs[i], [0.0, 0.0, 0.0]))
+        wait_for(lambda e=min(s + 400, n): len(got) >= e, 30.0, spin, f'{s + 400} poses')
+    node.destroy_subscription(sub)
+    node.destroy_publisher(pub)
+    pts = np.array([got[i + 1][0] for i in range(n)])
+    cov = np.array([got[i + 1][1] for i in range(n)])
+    return pts, cov
+
+
+def _start_node(params: Path, log: Path) -> subprocess.Popen:
+    fh = open(log, 'wb')  # noqa: SIM115 - the process owns it until stop
+    return subprocess.Popen([str(Path(sys.executable).parent / 'kinematics_node'),
+                             '--ros-args', '--params-file', str(params)],
+                            stdout=fh, stderr=subprocess.STDOUT)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+@pytest.mark.ros
+@pytest.mark.multiprocess
+def test_node_with_config_file_covers_1000_machines(probe, tmp_path: Path) -> None:
+    """kinematics_node --params-file config/cmm.yaml: 1000 machines x 15 envelope points."""
+    cfg = load_config(CONFIG)
+    legs, truth = _legs(cfg.geometry, cfg.tolerances, 1000, 2026)
+    proc = _start_node(CONFIG, tmp_path / 'kin.log')
+    try:
+        pts, cov = _through_node(probe, legs)
+    finally:
+        _stop(proc)
+    model = KinematicsModel(cfg.geometry, cfg.parameter_covariance, 1e-6)
+    core_pts, core_cov, status = model.solve(legs)
+    assert np.all(status == 0)
+    np.testing.assert_allclose(pts, core_pts, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(cov, core_cov, rtol=1e-9, atol=1e-9 * np.abs(core_cov).max())
+    inside = mahalanobis2(pts - truth, cov) <= K95_3D ** 2
+    frac = float(inside.mean())
+    assert 0.93 <= frac <= 0.98, frac
+    # per point too (1000 independent machines each): every interval meets 93-98 %
+    # (the rectangular convention over-covers slightly, ~96.3 %: light-tailed sums of uniforms)
+    lo, hi = clopper_pearson(inside.reshape(1000, 15).sum(axis=0), 1000)
+    assert np.all((lo <= 0.98) & (hi >= 0.93)), (lo, hi)
+
+
+@pytest.mark.ros
+@pytest.mark.multiprocess
+def test_node_with_calibrated_file_publishes_the_posterior(probe, tmp_path: Path) -> None:
+    """kinematics_node --params-file F.yaml (cmm calibrate --simulate --seed 0 --out F.yaml)."""
+    out = tmp_path / 'F.yaml'
+    r = subprocess.run([str(Path(sys.executable).parent / 'cmm'), 'calibrate', '--simulate',
+                        '--seed', '0', '--out', str(out)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    cfg = load_config(out)
+    true = virtual_machine(LIVE.geometry, LIVE.tolerances, 0)
+    legs = inverse(POINTS, true)
+    proc = _start_node(out, tmp_path / 'kin.log')
+    try:
+        pts, cov = _through_node(probe, legs)
+    finally:
+        _stop(proc)
+    expect = output_covariance(pts, cfg.geometry, cfg.parameter_covariance)
+    np.testing.assert_allclose(cov, expect, rtol=1e-9, atol=1e-9 * np.abs(expect).max())
+    assert np.abs(expect[:, 0, 1]).max() > 0                    # full, correlated
+    # tighter than before calibration, on every axis
+    before = output_covariance(POINTS, LIVE.geometry, LIVE.parameter_covariance)
+    assert np.all(np.diagonal(cov, axis1=1, axis2=2) < np.diagonal(before, axis1=1, axis2=2))
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
+    """kinematics_node with each seed's calibrated parameters file (--params-file through
+    the context's arguments, one context per seed): >= 93 % of the true errors in the
+    published region, pooled over 20 seeds x 15 envelope points, in cmm_frame."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: F401
+    from rclpy.executors import SingleThreadedExecutor
+
+    from cmm_ros.cli.calibrate import write_calibration
+    from cmm_ros.nodes.kinematics_node import KinematicsNode
+    inside, n = 0, 0
+    for seed in range(20):
+        true, res = _calibrated(seed)
+        f = tmp_path / f'cal{seed}.yaml'
+        write_calibration(res, LIVE, f, {})
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(f)])
+        try:
+            kin = KinematicsNode(context=ctx)
+            probe_node = rclpy.create_node('cov_probe', context=ctx)
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(kin)
+            ex.add_node(probe_node)
+            try:
+                assert kin.frame_id == 'cmm_frame'
+                np.testing.assert_allclose(kin.model.param_cov, res.covariance_canonical,
+                                           rtol=1e-12, atol=1e-30)
+                pts, cov = _through_node((probe_node, lambda: ex.spin_once(timeout_sec=0.02)),
+                                         inverse(POINTS, true))
+            finally:
+                ex.remove_node(kin)
+                ex.remove_node(probe_node)
+                kin.destroy_node()
+                probe_node.destroy_node()
+                ex.shutdown()
+        finally:
+            rclpy.try_shutdown(context=ctx)
+        d2 = mahalanobis2(pts - POINTS, cov)
+        assert np.all(np.isfinite(d2))
+        inside += int(np.sum(d2 <= K95_3D ** 2))
+        n += d2.size
+    # the same number from the core (no ROS) for the same machines
+    core = coverage_of_models(
+        [KinematicsModel(_calibrated(s)[1].geometry, _calibrated(s)[1].covariance_canonical)
+         for s in range(20)], [_calibrated(s)[0] for s in range(20)], POINTS)
+    assert inside / n == pytest.approx(core.pooled, abs=1e-12)
+    assert inside / n >= 0.93, inside / n
+    assert math.isfinite(core.pooled)
