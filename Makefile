@@ -1,5 +1,7 @@
 # cmm_ros: two commands on a fresh machine.
-#   make demo   creates .venv, installs the stack, runs a recorded session (main job)
+#   make demo   creates .venv, installs the stack, runs the main job: a recorded session,
+#               a ball-plate calibration session, cmm calibrate and a verification session
+#               on the same virtual machine (cmm demo)
 #   make test   creates .venv if needed, runs the whole suite (lint, types, tests)
 # Every ROS process stays on loopback (spec/stack.md, network rule).
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
@@ -27,7 +29,7 @@ $(STAMP): requirements-jazzy.txt requirements-test.txt setup.py setup.cfg packag
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/cmm session
+	$(BIN)/cmm demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .

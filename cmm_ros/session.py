@@ -181,6 +181,22 @@ class TargetResult:
         return float(np.sqrt(max(np.linalg.eigvalsh(self.covariance)[-1], 0.0)))
 
     @property
+    def mahalanobis(self) -> float:
+        """sqrt(e^T C^-1 e) of the error of the mean against the published covariance C."""
+        if not (len(self.points) and np.isfinite(self.covariance).all()):
+            return math.nan
+        e = self.error
+        try:
+            return float(np.sqrt(e @ np.linalg.solve(self.covariance, e)))
+        except np.linalg.LinAlgError:
+            return math.nan
+
+    @property
+    def inside95(self) -> bool:
+        """The error lies inside the published 95 % ellipsoid (Mahalanobis <= k_p = 2.7955)."""
+        return bool(self.mahalanobis <= K95_3D)
+
+    @property
     def as_expected(self) -> bool:
         return self.target.expect is None or self.target.expect == self.status
 
@@ -258,7 +274,8 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                 time_limit: float = 45.0, record: Path | None = None,
                 extra_nodes_factory: ExtraNodesFactory | None = None,
                 log: Callable[[str], None] = print,
-                executor: str = 'events') -> SessionResult:
+                executor: str = 'events',
+                true_geometry: Geometry | None = None) -> SessionResult:
     """Run ``plan`` on the in-process stack and return the measurements.
 
     Parameters
@@ -267,7 +284,7 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
     config : CmmConfig
         Nominal geometry and tolerances shared by every node.
     seed : int
-        Simulator seed (true geometry, noise).
+        Simulator seed (noise; also the true geometry unless ``true_geometry`` is given).
     rate_hz : float, Hz
         Interferometer rate. ``cmm session`` uses 1 kHz (the standalone default), which
         the EventsExecutor keeps with zero loss (docs/performance.md); this function
@@ -295,6 +312,10 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         ``SingleThreadedExecutor`` in a second thread of this process: Jazzy's
         EventsExecutor raises ``SystemError`` on subscription callbacks that take the
         message info, which the recorder needs for its receive timestamps.
+    true_geometry : Geometry, optional
+        The virtual machine, given explicitly (``simulator.true_geometry: explicit``):
+        the same machine can be measured with another configuration (e.g. calibrated
+        parameters), which a draw from the configured nominal would not give.
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
@@ -319,6 +340,10 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                     Parameter('simulator.max_speed', value=float(max_speed)),
                     Parameter('simulator.noise_sigma', value=float(noise_sigma)),
                     Parameter('simulator.initial_position', value=[0.0, 0.0, 0.4])]
+    if true_geometry is not None:
+        sim += [Parameter('simulator.true_geometry', value='explicit')]
+        sim += [Parameter(f'simulator.true.{k}', value=v)
+                for k, v in true_geometry.to_dict().items()]
     guard = shared + [Parameter('guard.sigma_max', value=float(sigma_max))]
 
     if record is not None and extra_nodes_factory is None:
@@ -491,10 +516,14 @@ def summary_text(session: SessionResult) -> str:
                  + (': ' + ', '.join(f'{r.target.name} ({r.status})' for r in rej) if rej
                     else ''))
     head = (f'{"target":<18} {"x":>7} {"y":>7} {"z":>7}  {"verdict":<15}{"n":>5} '
-            f'{"dx":>7} {"dy":>7} {"dz":>7}  {"|e|/s":>6}  {"sig_pr":>6} {"u95":>6}  '
-            f'{"obs sx":>6} {"obs sy":>6} {"obs sz":>6}')
-    lines += ['', 'positions in mm; errors (measured mean - target), sigmas and observed '
-              'scatter in um', head, '-' * len(head)]
+            f'{"ex":>7} {"ey":>7} {"ez":>7} {"|e|":>6}  {"d_M":>5} {"in95":>4}  '
+            f'{"sig1":>6} {"a95":>6}  {"obs sx":>6} {"obs sy":>6} {"obs sz":>6}')
+    lines += ['', 'positions in mm; e = measured mean - target, um; d_M = Mahalanobis '
+              'distance of e against the published covariance (inside the 95 % ellipsoid: '
+              f'd_M <= {K95_3D:.4f}); sig1 = largest principal standard deviation, um; '
+              'a95 = largest semi-axis of the 95 % ellipsoid, um; obs = observed scatter, um',
+              f'published covariance: {session.config.convention_text}',
+              head, '-' * len(head)]
     for r in session.results:
         x, y, z = (v * 1e3 for v in r.target.point)
         flag = '' if r.as_expected else f'  (expected {r.target.expect})'
@@ -503,8 +532,9 @@ def summary_text(session: SessionResult) -> str:
             e = r.error * 1e6
             s = r.principal_sigma * 1e6
             sc = r.scatter * 1e6
-            row += (f'{len(r.points):5d} {e[0]:7.3f} {e[1]:7.3f} {e[2]:7.3f}  '
-                    f'{np.linalg.norm(e) / s:6.2f}  {s:6.3f} {K95_3D * s:6.3f}  '
+            row += (f'{len(r.points):5d} {e[0]:7.3f} {e[1]:7.3f} {e[2]:7.3f} '
+                    f'{np.linalg.norm(e):6.3f}  {r.mahalanobis:5.2f} '
+                    f'{"yes" if r.inside95 else "NO":>4}  {s:6.3f} {K95_3D * s:6.3f}  '
                     f'{sc[0]:6.4f} {sc[1]:6.4f} {sc[2]:6.4f}')
         elif 'sigma_principal' in r.guard:
             row += f'{"":5} guard: principal sigma {r.guard["sigma_principal"] * 1e6:.3f} um'
@@ -516,17 +546,17 @@ def summary_text(session: SessionResult) -> str:
             row += f'{"":5} guard: {-r.guard["frame_margin"] * 1e3:.1f} mm outside the frame'
         lines.append(row + flag)
     if acc:
-        errs = np.array([np.linalg.norm(r.error) / r.principal_sigma for r in acc
-                         if len(r.points)])
+        dm = np.array([r.mahalanobis for r in acc if len(r.points)])
         scat = np.array([r.scatter for r in acc if len(r.points) > 1]) * 1e6
         lines += ['', 'interpretation: the error of the mean is the simulated machine\'s '
-                  'systematic deviation (one draw, so it is correlated between targets);',
-                  f'  |error| / predicted principal sigma: median {np.median(errs):.2f}, max '
-                  f'{errs.max():.2f} (k95 = {K95_3D:.3f}). The simulator draws each deviation '
-                  'uniformly within +-eps',
-                  f'  (sigma = eps/sqrt 3); the model uses the configured convention '
-                  f'({session.config.convention}, k = {session.config.coverage_factor:g}); '
-                  '--rectangular compares like with like.',
+                  'systematic deviation (one machine, so it is correlated between targets: '
+                  'the targets are not independent trials);',
+                  f'  Mahalanobis distance d_M: median {np.median(dm):.2f}, max {dm.max():.2f}; '
+                  f'{int(np.sum(dm <= K95_3D))} of {dm.size} inside the 95 % ellipsoid. The '
+                  'simulator draws each deviation uniformly within +-eps;',
+                  f'  the published covariance: {session.config.convention_text} '
+                  '(over many machines its 95 % region holds ~96 % of the true errors with the '
+                  'rectangular convention, ~52 % with eps = 3 sigma: cmm coverage).',
                   '  The observed scatter is interferometer noise only '
                   f'(median {np.median(scat):.4f} um per axis), far below the predicted sigma.']
     lines.append(f'kinematics refused samples: {session.refused_samples or "none"}')

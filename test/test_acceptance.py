@@ -81,7 +81,8 @@ def test_cli_calibrate_then_acceptance(tmp_path, capsys):
     assert main(['calibrate', '--simulate', '--seed', '0', '--out', str(out), '--json']) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep['identifiability']['without_datum']['rank'] == 36
-    assert rep['identifiability']['with_datum']['rank'] == 36
+    # the default MAP fit: nine machine numbers + 30 pose unknowns, full rank with the prior
+    assert rep['method'] == 'map' and rep['identifiability']['with_datum']['rank'] == 39
     val = rep['validation']
     assert val['calibrated']['rms_error'] < 0.2 * val['nominal']['rms_error']
     cfg = load_config(out)                        # usable as --config

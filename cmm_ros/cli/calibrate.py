@@ -375,6 +375,22 @@ def _plot_calibration(res: CalibrationResult, path: Path) -> None:
     plt.close(fig)
 
 
+def recorded_nominal(config: Path | None) -> CmmConfig | None:
+    """The nominal (uncalibrated) configuration a calibrated parameters file was made
+    from, as recorded in its report ``<file>.covariance.yaml``; None if there is none."""
+    if config is None:
+        return None
+    cov = covariance_path(Path(config))
+    if not cov.is_file():
+        return None
+    doc = yaml.safe_load(cov.read_text()) or {}
+    params = (doc.get('cmm_calibration') or {}).get('nominal_parameters')
+    if not isinstance(params, dict):
+        return None
+    from ..core.config import config_from_parameters
+    return config_from_parameters(params)
+
+
 def _nominal_for(args: argparse.Namespace, cfg: CmmConfig) -> tuple[Geometry, str]:
     """The nominal geometry the virtual machine is drawn from, and where it came from."""
     if args.nominal_config is not None:

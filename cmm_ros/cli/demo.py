@@ -1,0 +1,226 @@
+"""``cmm demo``: the main job with its loop closed (``make demo``).
+
+1. the scripted session (default plan) on the virtual machine of ``--seed``, recorded;
+2. a ball-plate calibration session on the **same** machine (the 5 x 5 plate in the 5
+   placements of the seeded virtual set-up), recorded;
+3. ``cmm calibrate`` of that recording (MAP with the tolerance prior) ->
+   ``calibrated.yaml`` (geometry + full posterior covariance);
+4. a verification session with ``calibrated.yaml`` on that same machine (the machine is
+   passed explicitly to the interferometer: ``simulator.true_geometry: explicit``);
+5. before/after per target: error (um, per axis and norm), its Mahalanobis distance
+   against the published covariance, inside/outside the 95 % ellipsoid, and the
+   virtual ISO 10360-2-style length test (E0) of both configurations on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.errormodel import K95_3D
+from ._common import CliError, add_config_arguments, config_from_args, emit
+
+DEFAULT_ARTIFACT = Path(__file__).resolve().parents[2] / 'config' / 'artifacts' / \
+    'ball_plate_5x5_20mm.yaml'
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        'demo', help='session, ball-plate calibration session, calibrate, verification '
+                     'session on the same virtual machine; before/after table (make demo)',
+        description='The main job with the loop closed: see the module docstring. '
+                    'Default configuration: the live stack (config/cmm.yaml semantics).')
+    p.add_argument('--seed', type=int, default=0,
+                   help='virtual machine and noise seed (default 0)')
+    p.add_argument('--out', type=Path, default=Path('out/demo'), metavar='DIR',
+                   help='recordings, calibrated.yaml and plots (default out/demo)')
+    p.add_argument('--dwell', type=float, default=0.3,
+                   help='dwell per target of the scripted sessions, s (default 0.3)')
+    p.add_argument('--cal-dwell', type=float, default=0.05,
+                   help='dwell per sphere of the calibration session, s (default 0.05)')
+    p.add_argument('--cal-speed', type=float, default=0.25,
+                   help='platform speed of the calibration session, m/s (default 0.25)')
+    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE')
+    p.add_argument('--json', action='store_true', help='machine-readable summary, SI units')
+    add_config_arguments(p)
+    p.set_defaults(func=_demo)
+
+
+def _verification_plan(dwell: float) -> list[Any]:
+    """The default plan; after calibration the guard may accept the envelope corners."""
+    from ..session import Target, default_plan
+    return [Target(t.name, t.point, t.dwell, None if t.expect == 'sigma_too_high' else t.expect,
+                   t.frame_id) for t in default_plan(dwell)]
+
+
+def _fmt(r: Any) -> tuple[str, ...]:
+    if not (r.accepted and len(r.points)):
+        return (r.status, '', '', '', '', '', '')
+    e = r.error * 1e6
+    return ('measured', f'{e[0]:+.3f}', f'{e[1]:+.3f}', f'{e[2]:+.3f}',
+            f'{np.linalg.norm(e):.3f}', f'{r.mahalanobis:.2f}', 'in' if r.inside95 else 'OUT')
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from ..core.acceptance import run_length_test
+    from ..core.artifact import ArtifactError, load_artifact, make_plan, standard_plate_poses
+    from ..core.calibration import (
+        STREAM_ACCEPTANCE,
+        CalibrationError,
+        identify,
+        virtual_machine,
+        virtual_setup,
+    )
+    from ..core.config import load_config
+    from ..core.simulator import PICOMETRE
+    from ..session import Target, default_plan, plot_session, run_session, summary_text
+    from ._common import table
+    from .calibrate import probing_data_from_bag, write_calibration
+
+    if args.seed < 0:
+        raise CliError(f'--seed must be >= 0, got {args.seed}')
+    for name in ('dwell', 'cal_dwell', 'cal_speed'):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and 0 < v <= 60):
+            raise CliError(f'--{name.replace("_", "-")} must be in (0, 60], got {v!r}')
+    cfg = config_from_args(args, live=True)
+    try:
+        art = load_artifact(args.artifact)
+    except ArtifactError as exc:
+        raise CliError(str(exc)) from exc
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log = (lambda s: None) if args.json else print
+    t_start = time.monotonic()
+    seed = args.seed
+    true = virtual_machine(cfg.geometry, cfg.tolerances, seed)
+    log(f'virtual machine: seed {seed}, every deviation uniform within +-eps around the '
+        f'{cfg.geometry.name} nominal (as interferometer_node and cmm calibrate --simulate '
+        f'--seed {seed} draw it); passed explicitly to every session below')
+
+    # 1. scripted session, the live configuration
+    log('\n== 1/4 scripted session, nominal parameters ==')
+    before = run_session(default_plan(args.dwell), cfg, seed=seed, rate_hz=1000.0,
+                         sigma_max=1.75e-6, time_limit=40.0, record=out / 'session.mcap',
+                         log=log, true_geometry=true)
+    plot_session(before, out / 'session.png')
+
+    # 2. ball-plate calibration session on the same machine
+    log('\n== 2/4 ball-plate calibration session (same machine) ==')
+    poses, centres = virtual_setup(art, standard_plate_poses(), seed)
+    plan = make_plan(art, poses, dwell=args.cal_dwell, true_centres=centres,
+                     name=f'{art.name}_5_placements_seed{seed}')
+    targets = [Target(f'pose{int(k)}/sphere{int(j):02d}', (float(p[0]), float(p[1]), float(p[2])),
+                      float(d), 'accepted')
+               for p, d, k, j in zip(plan.points, plan.dwell, plan.pose_index,
+                                     plan.sphere_index, strict=True)]
+    cal_bag = out / 'calibration.mcap'
+    cal_log = [0]
+
+    def quiet(s: str) -> None:  # one line per placement, not per sphere
+        cal_log[0] += 1
+        if s.startswith('[') and 'sphere00' in s:
+            log(s)
+    # the guard's limit is opened for the uncalibrated machine: the plate spans the
+    # whole envelope (docs/calibration.md)
+    cal = run_session(targets, cfg, seed=seed, rate_hz=1000.0, max_speed=args.cal_speed,
+                      sigma_max=1e-5, time_limit=120.0, record=cal_bag, log=quiet,
+                      true_geometry=true)
+    n_ok = sum(r.accepted and len(r.points) > 0 for r in cal.results)
+    log(f'    {n_ok} of {len(targets)} spheres probed, {cal.wall_time:.1f} s')
+
+    # 3. cmm calibrate of the recording
+    log('\n== 3/4 cmm calibrate (MAP with the tolerance prior) ==')
+    data = probing_data_from_bag(cal_bag, plan)
+    try:
+        result = identify(data, art, cfg.geometry, prior=cfg.parameter_covariance)
+    except CalibrationError as exc:
+        raise CliError(str(exc)) from exc
+    cal_file = out / 'calibrated.yaml'
+    write_calibration(result, cfg, cal_file,
+                      {'bag': {'path': str(cal_bag)},
+                       'simulator': {'seed': seed, 'true_geometry': true.to_dict()}})
+    log(f'    {result.n_targets} spheres, residual RMS {result.residual_rms * 1e9:.1f} nm '
+        f'(predicted {result.predicted_residual_rms * 1e9:.1f} nm); wrote {cal_file}')
+    cal_cfg = load_config(cal_file)
+
+    # 4. verification session with the calibrated parameters, same machine
+    log('\n== 4/4 verification session, calibrated parameters, same machine ==')
+    after = run_session(_verification_plan(args.dwell), cal_cfg, seed=seed, rate_hz=1000.0,
+                        sigma_max=1.75e-6, time_limit=40.0, log=log, true_geometry=true)
+    plot_session(after, out / 'verification.png')
+
+    # E0 of both configurations on the machine (virtual ISO 10360-2-style length test)
+    e0 = {}
+    for label, geom in (('nominal', cfg.geometry), ('calibrated', cal_cfg.geometry)):
+        e0[label] = run_length_test(geom, true, np.random.default_rng([seed, STREAM_ACCEPTANCE]),
+                                    samples=100, noise_sigma=1e-9, quantum=PICOMETRE)
+
+    rows = []
+    for rb, ra in zip(before.results, after.results, strict=True):
+        x, y, z = (v * 1e3 for v in rb.target.point)
+        rows.append((rb.target.name, f'{x:.0f} {y:.0f} {z:.0f}', *_fmt(rb), *_fmt(ra)))
+    heads = ('target', 'x y z mm',
+             'before', 'ex um', 'ey um', 'ez um', '|e| um', 'd_M', '95%',
+             'after', 'ex um', 'ey um', 'ez um', '|e| um', 'd_M', '95%')
+    acc_b = [r for r in before.results if r.accepted and len(r.points)]
+    acc_a = [r for r in after.results if r.accepted and len(r.points)]
+    sig_b = np.median([r.principal_sigma for r in acc_b]) * 1e6 if acc_b else float('nan')
+    sig_a = np.median([r.principal_sigma for r in acc_a]) * 1e6 if acc_a else float('nan')
+    lines = ['', f'before / after calibration on the same virtual machine (seed {seed}); '
+                 'e = measured mean - true position (um); d_M = Mahalanobis distance of e '
+                 'against the published covariance; 95%: inside the 95 % ellipsoid '
+                 f'(d_M <= k_p = {K95_3D:.4f}) or OUT',
+             f'published covariance before: {cfg.convention_text}; median largest principal '
+             f'standard deviation {sig_b:.3f} um',
+             f'published covariance after:  {cal_cfg.convention_text}; median largest '
+             f'principal standard deviation {sig_a:.3f} um',
+             table(heads, rows), '']
+    ins_b = sum(r.inside95 for r in acc_b)
+    ins_a = sum(r.inside95 for r in acc_a)
+    nb = [np.linalg.norm(r.error) * 1e6 for r in acc_b]
+    na = [np.linalg.norm(r.error) * 1e6 for r in acc_a]
+    lines.append(f'|e| before: median {np.median(nb):.3f} um, {ins_b} of {len(acc_b)} inside; '
+                 f'after: median {np.median(na):.3f} um, {ins_a} of {len(acc_a)} inside '
+                 '(the targets of one machine are correlated: not independent trials; '
+                 'coverage over machines: cmm coverage)')
+    lines.append('what is left after calibration is mostly a common translation / rotation '
+                 'of the frame (the three gauge directions): an artifact whose placement is '
+                 'unknown cannot see it, so it keeps its prior uncertainty and stays inside '
+                 'the published region')
+    lines.append('length test (virtual ISO 10360-2-style, 5 lengths x 7 lines x 3 repetitions, '
+                 'MPE_E0 = 0.3 um + L/1000):')
+    for label, r in e0.items():
+        lines.append(f'  {label:<10} max |E0| {r.max_abs_error * 1e6:.4f} um, '
+                     f'{r.ratio:.3f} of MPE: {"PASS" if r.passed else "FAIL"}')
+    lines.append('  (E0 compares lengths; a common translation of all points is invisible to '
+                 'it, the position errors above are not)')
+    lines.append(f'files: {out / "session.mcap"}, {cal_bag}, {cal_file}, '
+                 f'{out / "session.png"}, {out / "verification.png"}; total '
+                 f'{time.monotonic() - t_start:.1f} s')
+    if not args.json:
+        log('\n-- verification session summary --')
+        log(summary_text(after))
+    data_out = {
+        'seed': seed, 'true_geometry': true.to_dict(), 'calibrated': str(cal_file),
+        'targets': [{'name': rb.target.name, 'point': list(rb.target.point),
+                     'before': _json(rb), 'after': _json(ra)}
+                    for rb, ra in zip(before.results, after.results, strict=True)],
+        'e0': {k: v.summary() for k, v in e0.items()},
+        'calibration_spheres': n_ok, 'wall_time_s': time.monotonic() - t_start,
+    }
+    emit(args, '\n'.join(lines), data_out)
+    ok = all(r.as_expected for r in before.results) and n_ok == len(targets)
+    return 0 if ok else 1
+
+
+def _json(r: Any) -> dict[str, Any]:
+    measured = bool(r.accepted and len(r.points))
+    return {'status': r.status, 'error': r.error if measured else None,
+            'covariance': r.covariance if measured else None,
+            'mahalanobis': r.mahalanobis if measured else None,
+            'inside95': r.inside95 if measured else None}
