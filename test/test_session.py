@@ -64,3 +64,48 @@ def test_cli_json_with_plan(tmp_path, capsys) -> None:
     assert rc == 0
     assert [t['status'] for t in data['targets']] == ['accepted', 'outside_frame']
     assert (tmp_path / 's.png').stat().st_size > 10_000
+
+
+def test_same_machine_with_calibrated_parameters(tmp_path, capsys) -> None:
+    """cmm session --config F.yaml --machine-seed S measures the machine F.yaml was made on."""
+    from cmm_ros.cli import main
+    from cmm_ros.core.calibration import virtual_machine
+    from cmm_ros.core.config import load_config
+    from cmm_ros.core.errormodel import K95_3D, output_covariance
+    cal = tmp_path / 'F.yaml'
+    assert main(['calibrate', '--simulate', '--seed', '5', '--out', str(cal), '--json']) == 0
+    capsys.readouterr()
+    f = tmp_path / 'plan.yaml'
+    f.write_text('- {point: [0.02, -0.01, 0.4], dwell: 0.2, expect: accepted}\n')
+    live = CmmConfig(convention='rectangular')
+    true = virtual_machine(live.geometry, live.tolerances, 5)
+    runs = {}
+    for label, extra in (('cal', ['--config', str(cal), '--machine-seed', '5', '--seed', '1']),
+                         ('nominal', ['--seed', '5'])):
+        rc = main(['session', '--plan', str(f), '--json', '--no-record', '--no-plot',
+                   '--time-limit', '20', '--rate', '500', *extra])
+        runs[label] = json.loads(capsys.readouterr().out)
+        assert rc == 0
+        assert runs[label]['true_geometry'] == true.to_dict()        # the same machine
+    cfg = load_config(cal)
+    t_cal = runs['cal']['targets'][0]
+    t_nom = runs['nominal']['targets'][0]
+    # what the node published is the calibrated posterior, full and correlated
+    expect = output_covariance(t_cal['mean'], cfg.geometry, cfg.parameter_covariance)
+    np.testing.assert_allclose(np.array(t_cal['covariance']), expect, rtol=1e-6)
+    assert runs['nominal']['published_covariance'].startswith('rectangular')
+    assert t_cal['mahalanobis'] < K95_3D and t_cal['inside95']
+    assert np.linalg.norm(t_cal['error']) < np.linalg.norm(t_nom['error'])
+
+
+def test_source_convention_is_one_flag_away(tmp_path, capsys) -> None:
+    from cmm_ros.cli import main
+    f = tmp_path / 'plan.yaml'
+    f.write_text('- {point: [0.0, 0.0, 0.4], dwell: 0.2, expect: accepted}\n'
+                 '- {point: [0.05, 0.05, 0.45], expect: sigma_too_high}\n')
+    rc = main(['session', '--plan', str(f), '--json', '--no-record', '--no-plot', '--k', '3',
+               '--time-limit', '20', '--rate', '500'])
+    data = json.loads(capsys.readouterr().out)
+    assert rc == 0 and data['published_covariance'].startswith('normal: sigma = eps / 3')
+    assert data['targets'][0]['principal_sigma'] < 1e-6 < data['targets'][1]['guard'][
+        'sigma_principal']
