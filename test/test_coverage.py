@@ -212,9 +212,10 @@ def _through_node(probe, legs: np.ndarray, namespace: str = ''):
              30.0, spin, 'kinematics_node matched')
     n = legs.shape[0]
     for s in range(0, n, 400):   # within the RELIABLE depth (1000), waiting per batch
-        for i in range(s, min(s + 400, n)):
+        end = min(s + 400, n)
+        for i in range(s, end):
             pub.publish(joint_state(i + 1, legs[i], [0.0, 0.0, 0.0]))
-        wait_for(lambda e=min(s + 400, n): len(got) >= e, 30.0, spin, f'{s + 400} poses')
+        wait_for(lambda end=end: len(got) >= end, 30.0, spin, f'{end} poses')
     node.destroy_subscription(sub)
     node.destroy_publisher(pub)
     pts = np.array([got[i + 1][0] for i in range(n)])
@@ -317,8 +318,9 @@ def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
                 assert kin.frame_id == 'cmm_frame'
                 np.testing.assert_allclose(kin.model.param_cov, res.covariance_canonical,
                                            rtol=1e-12, atol=1e-30)
-                pts, cov = _through_node((probe_node, lambda: ex.spin_once(timeout_sec=0.02)),
-                                         inverse(POINTS, true))
+                pts, cov = _through_node(
+                    (probe_node, lambda ex=ex: ex.spin_once(timeout_sec=0.02)),
+                    inverse(POINTS, true))
             finally:
                 ex.remove_node(kin)
                 ex.remove_node(probe_node)

@@ -204,3 +204,23 @@ def machine_info() -> dict[str, Any]:
     except OSError:
         load = (float('nan'),) * 3
     return {'nproc': os.cpu_count(), 'cpu': model, 'loadavg': [round(v, 2) for v in load]}
+
+
+#: Parameters file of the benchmarked kinematics_node (``cmm bench --kin-params FILE``,
+#: e.g. a calibrated file with a full tolerance.covariance); None = the node defaults.
+KIN_PARAMS: list[str | None] = [None]
+
+
+def kin_overrides() -> list[Any]:
+    """In-process ``parameter_overrides`` of the benchmarked kinematics_node."""
+    if KIN_PARAMS[0] is None:
+        return []
+    from rclpy.parameter import Parameter
+
+    from ..core.config import load_config
+    return [Parameter(k, value=v) for k, v in load_config(KIN_PARAMS[0]).to_parameters().items()]
+
+
+def kin_ros_args() -> list[str]:
+    """``--params-file FILE`` for a kinematics_node subprocess (or nothing)."""
+    return [] if KIN_PARAMS[0] is None else ['--params-file', str(KIN_PARAMS[0])]

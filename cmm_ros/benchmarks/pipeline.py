@@ -24,7 +24,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ._ros import Proc, exe, machine_info, make_executor, median, spin_for
+from ._ros import (
+    KIN_PARAMS,
+    Proc,
+    exe,
+    kin_overrides,
+    kin_ros_args,
+    machine_info,
+    make_executor,
+    median,
+    spin_for,
+)
 
 SUITE_NAME = 'batch'
 
@@ -91,7 +101,7 @@ def run_inprocess(rate: float, block: int, duration: float, bag: Path,
     try:
         rec = SessionRecorder(bag, {t: 'sensor_msgs/msg/PointCloud2' for t in TOPICS},
                               context=ctx, depth=1000, compression=compression)
-        kin = KinematicsNode(context=ctx)
+        kin = KinematicsNode(context=ctx, parameter_overrides=kin_overrides())
         nodes = [rec, kin]
         for n in nodes:
             ex.add_node(n)
@@ -146,7 +156,8 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
                                           '--depth', '1000', '--compression', compression,
                                           '--ros-args', '--log-level',
                                           'warn'], 'session_recorder')
-    kin = Proc(exe('kinematics_node') + ['--ros-args', '--log-level', 'warn'], 'kinematics')
+    kin = Proc(exe('kinematics_node') + ['--ros-args', *kin_ros_args(), '--log-level', 'warn'],
+               'kinematics')
     procs = [rec, kin]
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=[])
@@ -238,6 +249,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if not 1 <= b <= 1_000_000:
             raise ValueError(f'--block-sizes: {b} outside [1, 1e6]')
     say = (lambda s: None) if getattr(args, 'json', False) else print
+    KIN_PARAMS[0] = getattr(args, 'kin_params', None)
+    if KIN_PARAMS[0] is not None:
+        say(f'kinematics_node parameters: {KIN_PARAMS[0]}')
     info = machine_info()
     say(f'machine: {info["nproc"]} CPU(s), {info["cpu"]}, load average {info["loadavg"]}')
     results: dict[str, Any] = {'suite': SUITE_NAME, 'machine': info, 'rate_hz': rate,

@@ -26,9 +26,12 @@ from typing import Any
 
 from ._ros import (
     EXECUTORS,
+    KIN_PARAMS,
     Proc,
     StampSink,
     exe,
+    kin_overrides,
+    kin_ros_args,
     machine_info,
     make_echo_node,
     make_executor,
@@ -49,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help=f'executors to compare (default {",".join(EXECUTORS)})')
     g.add_argument('--processes', action='store_true',
                    help='also run the chains across processes (loopback)')
+    g.add_argument('--kin-params', metavar='FILE',
+                   help='parameters file of the benchmarked kinematics_node (ros and batch '
+                        'suites), e.g. a calibrated one with a full tolerance.covariance')
 
 
 def _parse_list(text: str, conv: Any, what: str) -> list[Any]:
@@ -87,7 +93,7 @@ def run_inprocess(executor_kind: str, chain: str, rate: float, duration: float,
             mid = make_echo_node(ctx, JointState, 'joint_states', ['echo/a', 'echo/b'])
             topic, mtype = 'echo/a', JointState
         else:
-            mid = KinematicsNode(context=ctx)
+            mid = KinematicsNode(context=ctx, parameter_overrides=kin_overrides())
             topic, mtype = 'probe/pose', PoseWithCovarianceStamped
         sink_node = rclpy.create_node('bench_sink', context=ctx)
         sink = StampSink(sink_node, mtype, topic, rate)
@@ -131,7 +137,8 @@ def run_multiprocess(chain: str, rate: float, duration: float,
             procs.append(Proc(exe('echo') + ['--ros-args', '--log-level', 'warn'], 'echo'))
         else:
             topic, mtype = 'probe/pose', PoseWithCovarianceStamped
-            procs.append(Proc(exe('kinematics_node') + ['--ros-args', '--log-level', 'warn'],
+            procs.append(Proc(exe('kinematics_node') + ['--ros-args', *kin_ros_args(),
+                                                        '--log-level', 'warn'],
                               'kinematics_node'))
         node = rclpy.create_node('bench_sink', context=ctx)
         sink = StampSink(node, mtype, topic, rate)
@@ -189,6 +196,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     repeats = int(getattr(args, 'repeats', 3))
     quiet = bool(getattr(args, 'json', False))
     say = (lambda s: None) if quiet else print
+    KIN_PARAMS[0] = getattr(args, 'kin_params', None)
+    if KIN_PARAMS[0] is not None:
+        say(f'kinematics_node parameters: {KIN_PARAMS[0]}')
     info = machine_info()
     say(f'machine: {info["nproc"]} CPU(s), {info["cpu"]}, load average {info["loadavg"]}')
     results: dict[str, Any] = {'suite': SUITE_NAME, 'machine': info, 'repeats': repeats,

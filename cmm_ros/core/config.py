@@ -103,7 +103,8 @@ class CmmConfig:
             return 'full parameter covariance (tolerance.covariance, e.g. after calibration)'
         if self.convention == 'rectangular':
             return 'rectangular: sigma = eps / sqrt 3 (GUM 4.3.7)'
-        return f'normal: sigma = eps / {self.coverage_factor:g} (eps = {self.coverage_factor:g} sigma)'
+        k = self.coverage_factor
+        return f'normal: sigma = eps / {k:g} (eps = {k:g} sigma)'
 
     def to_parameters(self) -> dict[str, Any]:
         """Flat ROS parameter dictionary (the keys of ``config/cmm.yaml``)."""

@@ -33,7 +33,6 @@ from scipy.stats import beta
 
 from .errormodel import K95_3D, KinematicsModel
 from .geometry import Geometry, Tolerances
-from .kinematics import forward_ab
 
 __all__ = [
     'K95_3D',
