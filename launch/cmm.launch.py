@@ -1,6 +1,10 @@
 """Bring up the three nodes of the stack with config/cmm.yaml (ROS 2 Jazzy installs).
 
     ros2 launch cmm_ros cmm.launch.py [params_file:=/path/to/cmm.yaml] [namespace:=cmm]
+
+config/cmm.yaml publishes the rectangular convention (sigma = eps / sqrt 3); a calibrated
+file (``cmm calibrate --out F.yaml``: geometry + tolerance.covariance) goes in as
+``params_file:=F.yaml``.
 """
 
 # ruff: noqa: I001  (the repo's launch/ folder makes ruff take `launch` for first-party)

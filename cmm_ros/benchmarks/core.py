@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..core.config import CmmConfig
-from ..core.errormodel import output_covariance
+from ..core.errormodel import KinematicsModel, output_covariance
 from ..core.geometry import Geometry
 from ..core.kinematics import forward, inverse
 from ..core.montecarlo import run_monte_carlo
@@ -128,6 +128,30 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
          lambda: run_monte_carlo(point, cfg, trials=trials, seed=1),
          nb, lambda: _baseline_mc(point, cfg, nb, 1)),
     ]
+    # the node's paths (KinematicsModel), with the diagonal and with a full, correlated
+    # Lambda_p (as after calibration: tolerance.covariance)
+    d = np.sqrt(np.diag(lam))
+    corr = 0.5 * np.eye(15) + 0.5 * np.ones((15, 15))      # every pair correlated 0.5
+    lam_full = d[:, None] * corr * d[None, :]
+    po, co = np.empty((n, 3)), np.empty((n, 6))
+    n1 = min(n, 20000)
+    legs1 = legs[:n1].tolist()
+    for label, lm in (('diagonal', lam), ('full', lam_full)):
+        model = KinematicsModel(g, lm)
+        ref = output_covariance(forward(sub_legs[:50], g), g, lm)
+        np.testing.assert_allclose(_baseline_cov(sub_pts[:50], g, lm), ref, rtol=1e-9,
+                                   atol=1e-25)
+        st = model.solve_into(legs[:50], po[:50], co[:50])
+        assert not st.any()
+        np.testing.assert_allclose(co[:50, 5], ref[:, 2, 2], rtol=1e-9)
+        one = model.solve_one(*legs1[0])[2]
+        assert abs(one[0] - ref[0, 0, 0]) <= 1e-9 * ref[0, 0, 0]
+        cases.append((f'node batch solve_into, {label} Lambda', n,
+                      lambda m=model: m.solve_into(legs, po, co),
+                      nb, lambda lm=lm: _baseline_cov(_baseline_fk(sub_legs, g), g, lm)))
+        cases.append((f'node per-message solve_one, {label}', n1,
+                      lambda m=model: [m.solve_one(*row) for row in legs1],
+                      nb, lambda lm=lm: _baseline_cov(_baseline_fk(sub_legs, g), g, lm)))
     for name, size, batch, bsize, base in cases:
         t_batch = median_time(batch, repeats)
         t_base = median_time(base, max(1, repeats // 2))
@@ -135,6 +159,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         results[name] = {'batch_seconds': t_batch, 'batch_per_s': rate,
                          'baseline_per_s': base_rate, 'ratio': rate / base_rate}
         if not quiet:
-            print(f'{name:30s} {size:>9d} in {t_batch * 1e3:8.1f} ms  {rate:12.4g}/s   '
+            print(f'{name:42s} {size:>9d} in {t_batch * 1e3:8.1f} ms  {rate:12.4g}/s   '
                   f'baseline {base_rate:10.4g}/s   ratio {rate / base_rate:8.1f}x')
     return results

@@ -19,6 +19,11 @@ configuration (start and valid live changes); a sample goes through its scalar p
 ``solve_one`` (Python floats, no numpy call), about 7 us instead of ~0.65 ms through
 the generic batch functions with N = 1 (docs/performance.md).
 
+The published covariance is J Lambda_p J^T with Lambda_p from ``tolerance.*`` (the
+rectangular convention by default) or, when set, the full 15 x 15
+``tolerance.covariance`` (e.g. a calibration's posterior); a full Lambda_p goes through
+the model's 9 x 9 form over (a_i, b_i, o_i), about 5 us per sample in ``solve_one``.
+
 Batched mode: ``joint_states_block`` (sensor_msgs/PointCloud2, fields t l1 l2 l3
 valid, see ``_batch``) is solved in one vectorised call (``KinematicsModel.solve``)
 and published on ``probe/points_block`` (t x y z cxx cxy cxz cyy cyz czz status);
