@@ -16,7 +16,11 @@ def test_bench_prints_ratio_lines(capsys):
                  '--repeats', '1']) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     names = [ln.split()[0] for ln in lines]
-    assert names == ['forward_kinematics', 'forward_kinematics+covariance', 'monte_carlo']
+    assert names[:3] == ['forward_kinematics', 'forward_kinematics+covariance', 'monte_carlo']
+    # the node's paths, diagonal and full Lambda, batched and per message
+    assert [ln[:42].strip() for ln in lines[3:]] == [
+        'node batch solve_into, diagonal Lambda', 'node per-message solve_one, diagonal',
+        'node batch solve_into, full Lambda', 'node per-message solve_one, full']
     assert all('ratio' in ln and 'baseline' in ln for ln in lines)
 
 

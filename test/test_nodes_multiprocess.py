@@ -100,7 +100,8 @@ def test_guard_process_verdicts(probe) -> None:
     assert [r.message for r in rejected] == ['unreachable', 'sigma_too_high']
     assert accepted[0].point.y == 0.01
     high = {kv.key: kv.value for kv in rejected[1].values}
-    assert float(high['sigma_principal']) > float(high['sigma_max']) == 1e-6
+    # config/cmm.yaml: rectangular convention, guard.sigma_max 1.75 um
+    assert float(high['sigma_principal']) > float(high['sigma_max']) == 1.75e-6
     unreach = {kv.key: kv.value for kv in rejected[0].values}
     assert float(unreach['leg_1']) > float(unreach['l_max'])
 
