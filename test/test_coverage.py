@@ -130,6 +130,7 @@ def _calibrated(seed: int, prior: bool = True):
     return true, res
 
 
+@pytest.mark.slow
 def test_map_calibration_improves_every_axis_and_covers_over_20_seeds() -> None:
     cal = calibration_coverage(LIVE, PLATE, range(20))
     assert cal.method == 'map'
@@ -224,10 +225,10 @@ def _through_node(probe, legs: np.ndarray, namespace: str = ''):
 
 
 def _start_node(params: Path, log: Path) -> subprocess.Popen:
-    fh = open(log, 'wb')  # noqa: SIM115 - the process owns it until stop
-    return subprocess.Popen([str(Path(sys.executable).parent / 'kinematics_node'),
-                             '--ros-args', '--params-file', str(params)],
-                            stdout=fh, stderr=subprocess.STDOUT)
+    with open(log, 'wb') as fh:  # the child keeps its own descriptor
+        return subprocess.Popen([str(Path(sys.executable).parent / 'kinematics_node'),
+                                 '--ros-args', '--params-file', str(params)],
+                                stdout=fh, stderr=subprocess.STDOUT)
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -238,6 +239,7 @@ def _stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
+    assert proc.returncode in (0, -15), f'kinematics_node exited with {proc.returncode}'
 
 
 @pytest.mark.ros
@@ -302,8 +304,10 @@ def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
     from cmm_ros.cli.calibrate import write_calibration
     from cmm_ros.nodes.kinematics_node import KinematicsNode
     inside, n = 0, 0
+    fits = []
     for seed in range(20):
         true, res = _calibrated(seed)
+        fits.append((true, res))
         f = tmp_path / f'cal{seed}.yaml'
         write_calibration(res, LIVE, f, {})
         ctx = rclpy.Context()
@@ -335,8 +339,8 @@ def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
         n += d2.size
     # the same number from the core (no ROS) for the same machines
     core = coverage_of_models(
-        [KinematicsModel(_calibrated(s)[1].geometry, _calibrated(s)[1].covariance_canonical)
-         for s in range(20)], [_calibrated(s)[0] for s in range(20)], POINTS)
+        [KinematicsModel(res.geometry, res.covariance_canonical) for _, res in fits],
+        [true for true, _ in fits], POINTS)
     assert inside / n == pytest.approx(core.pooled, abs=1e-12)
     assert inside / n >= 0.93, inside / n
     assert math.isfinite(core.pooled)
