@@ -43,6 +43,7 @@ from cmm_ros.core.coverage import (
 from cmm_ros.core.errormodel import KinematicsModel, output_covariance
 from cmm_ros.core.kinematics import forward, inverse
 from cmm_ros.core.simulator import draw_true_geometry
+from cmm_ros.core.task import total_parameter_covariance
 
 PLATE = load_artifact(REPO / 'config' / 'artifacts' / 'ball_plate_5x5_20mm.yaml')
 LIVE = CmmConfig(convention='rectangular')
@@ -224,6 +225,9 @@ def _through_node(probe, legs: np.ndarray, namespace: str = ''):
     return pts, cov
 
 
+NODE_NOISE = 1e-9  # kinematics_node's default noise_sigma, m
+
+
 def _start_node(params: Path, log: Path) -> subprocess.Popen:
     with open(log, 'wb') as fh:  # the child keeps its own descriptor
         return subprocess.Popen([str(Path(sys.executable).parent / 'kinematics_node'),
@@ -253,7 +257,9 @@ def test_node_with_config_file_covers_1000_machines(probe, tmp_path: Path) -> No
         pts, cov = _through_node(probe, legs)
     finally:
         _stop(proc)
-    model = KinematicsModel(cfg.geometry, cfg.parameter_covariance, 1e-6)
+    # the node publishes the total of one sample: geometry plus its noise_sigma (1 nm)
+    model = KinematicsModel(cfg.geometry,
+                            total_parameter_covariance(cfg.parameter_covariance, NODE_NOISE), 1e-6)
     core_pts, core_cov, status = model.solve(legs)
     assert np.all(status == 0)
     np.testing.assert_allclose(pts, core_pts, atol=1e-12, rtol=0)
@@ -284,7 +290,8 @@ def test_node_with_calibrated_file_publishes_the_posterior(probe, tmp_path: Path
         pts, cov = _through_node(probe, legs)
     finally:
         _stop(proc)
-    expect = output_covariance(pts, cfg.geometry, cfg.parameter_covariance)
+    expect = output_covariance(pts, cfg.geometry,
+                               total_parameter_covariance(cfg.parameter_covariance, NODE_NOISE))
     np.testing.assert_allclose(cov, expect, rtol=1e-9, atol=1e-9 * np.abs(expect).max())
     assert np.abs(expect[:, 0, 1]).max() > 0                    # full, correlated
     # tighter than before calibration, on every axis
@@ -320,8 +327,10 @@ def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
             ex.add_node(probe_node)
             try:
                 assert kin.frame_id == 'cmm_frame'
-                np.testing.assert_allclose(kin.model.param_cov, res.covariance_canonical,
-                                           rtol=1e-12, atol=1e-30)
+                np.testing.assert_allclose(
+                    kin.model.param_cov,
+                    total_parameter_covariance(res.covariance_canonical, kin.noise_sigma),
+                    rtol=1e-12, atol=1e-30)
                 pts, cov = _through_node(
                     (probe_node, lambda ex=ex: ex.spin_once(timeout_sec=0.02)),
                     inverse(POINTS, true))

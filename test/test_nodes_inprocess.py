@@ -293,7 +293,7 @@ def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness_f
     poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
     pub = h.probe.create_publisher(JointState, 'joint_states', 10)
     assert node.uncertainty_split() == {}          # nothing measured yet
-    cfg = CmmConfig()
+    cfg = node.params.config   # the node's own (live default: rectangular)
     target = np.array([0.03, -0.02, 0.38])
     wait_for(lambda: pub.get_subscription_count() > 0, 5.0, h.spin, 'discovery')
     pub.publish(joint_state(1_000, inverse(target, cfg.geometry), [0, 0, 0]))
@@ -331,7 +331,7 @@ def test_batched_mode_publishes_the_total_and_updates_the_split(ros_context) -> 
     node = KinematicsNode(context=ros_context,
                           parameter_overrides=[Parameter('noise_sigma', value=3e-9)])
     try:
-        cfg = CmmConfig()
+        cfg = node.params.config
         pts = np.array([[0.0, 0.0, 0.4], [0.02, 0.01, 0.42], [0.0, 0.0, 0.4]])
         legs = inverse(pts, cfg.geometry)
         legs[2, 0] = math.nan                                  # last sample refused

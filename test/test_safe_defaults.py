@@ -230,14 +230,14 @@ def test_limits_locked_at_start_and_live_changes_visible(ros_context) -> None:
         _, _, values = guard._status()
         assert values['allow_live_changes'] is False and values['param_changes'] == 0
         assert values['param.geometry.l_max'] == 0.55
-        assert values['param.guard.sigma_max'] == 1e-6
+        assert values['param.guard.sigma_max'] == 1.75e-6
         assert values['param.geometry.frame_radius'] == '0.288 0.288 0.288'
         # allowed at start: accepted, logged, counted, shown
         res = live.set_parameters([Parameter('guard.sigma_max', value=5e-6)])[0]
         assert res.successful
         _, _, values = live._status()
         assert values['param_changes'] == 1
-        assert values['last_param_change'] == 'guard.sigma_max: 1e-06 -> 5e-06'
+        assert values['last_param_change'] == 'guard.sigma_max: 1.75e-06 -> 5e-06'
         assert values['param.guard.sigma_max'] == 5e-6 and values['sigma_max'] == 5e-6
     finally:
         for n in (guard, kin, live):
@@ -322,6 +322,6 @@ def test_executable_refuses_remote_widening_and_logs_allowed_changes(probe, tmp_
     assert 'refused live change of geometry.l_max is locked' in locked.output()
     out = live.output()
     assert 'parameter geometry.l_max: 0.55 -> 10.0' in out
-    assert 'parameter guard.sigma_max: 1e-06 -> 1.0' in out
+    assert 'parameter guard.sigma_max: 1.75e-06 -> 1.0' in out
     # the locked guard refused z = 5 m; the live one (before its change) did too
     assert {r.message for r in rejected} == {'unreachable'}

@@ -91,7 +91,10 @@ def test_same_machine_with_calibrated_parameters(tmp_path, capsys) -> None:
     t_cal = runs['cal']['targets'][0]
     t_nom = runs['nominal']['targets'][0]
     # what the node published is the calibrated posterior, full and correlated
-    expect = output_covariance(t_cal['mean'], cfg.geometry, cfg.parameter_covariance)
+    # (plus the node's 1 nm reading noise: probe/pose is the total of one sample)
+    from cmm_ros.core.task import total_parameter_covariance
+    expect = output_covariance(t_cal['mean'], cfg.geometry,
+                               total_parameter_covariance(cfg.parameter_covariance, 1e-9))
     np.testing.assert_allclose(np.array(t_cal['covariance']), expect, rtol=1e-6)
     assert runs['nominal']['published_covariance'].startswith('rectangular')
     assert t_cal['mahalanobis'] < K95_3D and t_cal['inside95']

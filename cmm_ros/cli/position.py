@@ -102,7 +102,8 @@ def _calibrate_in_process(cfg: CmmConfig, true: Geometry, args: argparse.Namespa
                             noise_sigma=args.noise,
                             source=f'simulate seed={args.seed} (pure simulator)')
     try:
-        return identify(data, art, cfg.geometry).geometry
+        # the same fit as cmm calibrate: MAP with the tolerance prior
+        return identify(data, art, cfg.geometry, prior=cfg.parameter_covariance).geometry
     except CalibrationError as exc:
         raise CliError(str(exc)) from exc
 
@@ -124,7 +125,7 @@ def _models(cfg: CmmConfig, true: Geometry, args: argparse.Namespace
 
 
 def _run(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
+    cfg = config_from_args(args, live=True)
     if args.calibrated is not None and args.no_calibration:
         raise CliError('give --calibrated or --no-calibration, not both')
     if args.repetitions < 1 or args.samples < 1:
