@@ -4,6 +4,9 @@
 # Every ROS process stays on loopback (spec/stack.md, network rule).
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= 77
+# DDS sockets on 127.0.0.1 only (config/fastdds/loopback.xml, loaded by every executable);
+# `make demo CMM_ROS_NETWORK=multi-host` lifts it (docs/security.md)
+export CMM_ROS_NETWORK ?= loopback
 export MPLBACKEND := Agg
 export PYTHONDONTWRITEBYTECODE := 1
 

@@ -328,6 +328,10 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                 'cannot be imported); running without recording')
             record = None
 
+    from .nodes._network import apply_network_profile
+    from .nodes._security import check_security
+    apply_network_profile()  # loopback-only DDS unless CMM_ROS_NETWORK=multi-host
+    check_security()
     context = rclpy.Context()
     rclpy.init(context=context, args=[])
     nodes: list[Any] = []

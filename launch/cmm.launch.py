@@ -1,6 +1,10 @@
 """Bring up the three nodes of the stack with config/cmm.yaml (ROS 2 Jazzy installs).
 
     ros2 launch cmm_ros cmm.launch.py [params_file:=/path/to/cmm.yaml] [namespace:=cmm]
+                                      [network:=loopback|multi-host]
+
+network: every node loads the shipped loopback-only Fast DDS profile
+(share/cmm_ros/config/fastdds/loopback.xml) unless ``multi-host`` (docs/security.md).
 """
 
 # ruff: noqa: I001  (the repo's launch/ folder makes ruff take `launch` for first-party)
@@ -19,13 +23,19 @@ def generate_launch_description():
     default_params = os.path.join(get_package_share_directory('cmm_ros'), 'config', 'cmm.yaml')
     params_file = LaunchConfiguration('params_file')
     namespace = LaunchConfiguration('namespace')
+    network = LaunchConfiguration('network')
     actions = [
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS 2 parameters file shared by every node'),
         DeclareLaunchArgument('namespace', default_value='',
                               description='namespace of the stack'),
+        DeclareLaunchArgument('network', default_value='loopback',
+                              choices=['loopback', 'multi-host'],
+                              description='loopback: DDS on 127.0.0.1 only (shipped Fast DDS '
+                                          'profile); multi-host: the ROS environment decides'),
     ]
     for name in NODES:
         actions.append(Node(package='cmm_ros', executable=name, name=name,
-                            namespace=namespace, parameters=[params_file], output='screen'))
+                            namespace=namespace, parameters=[params_file], output='screen',
+                            additional_env={'CMM_ROS_NETWORK': network}))
     return LaunchDescription(actions)

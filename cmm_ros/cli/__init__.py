@@ -10,7 +10,9 @@ commands run without ROS.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import pkgutil
 import sys
 from collections.abc import Sequence
@@ -39,10 +41,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cmm`` console script; returns the exit status."""
+    from ..nodes._network import NetworkConfigError, apply_network_profile
+    from ..nodes._security import SecurityUnavailable, check_security
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        # every command that starts DDS participants (session, bench) does it on loopback
+        apply_network_profile()
+        if args.command in ('session', 'bench'):
+            check_security()
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # a full disk or closed pipe is reported here, not at exit
+        return status
+    except OSError as exc:
+        if exc.filename is None and exc.errno in (errno.ENOSPC, errno.EPIPE, errno.EIO):
+            _silence_stdout()
+            print(f'cmm {args.command}: error: cannot write the output: '
+                  f'{os.strerror(exc.errno)}', file=sys.stderr)
+            return 2
+        where = f'{exc.filename}: ' if exc.filename else ''
+        print(f'cmm {args.command}: error: {where}{exc.strerror or exc}', file=sys.stderr)
+        return 2
+    except (NetworkConfigError, SecurityUnavailable) as exc:
+        print(f'cmm {args.command}: error: {exc}', file=sys.stderr)
+        return 2
     except CliError as exc:
         print(f'cmm {args.command}: error: {exc}', file=sys.stderr)
         return 2
@@ -52,6 +75,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f'cmm {args.command}: interrupted', file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == '__main__':

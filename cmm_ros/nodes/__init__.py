@@ -12,7 +12,25 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ['run_node']
+__all__ = ['run_node', 'prepare_process']
+
+
+def prepare_process(prog: str, argv: Sequence[str] = ()) -> int | None:
+    """Network profile and security check before ``rclpy.init``.
+
+    Returns None when the process may go on, else the exit status (2) after printing
+    one line naming the problem. See :mod:`._network` and :mod:`._security`.
+    """
+    from ._network import NetworkConfigError, apply_network_profile
+    from ._security import SecurityUnavailable, check_security
+
+    try:
+        apply_network_profile()
+        check_security(ros_args=argv)
+    except (NetworkConfigError, SecurityUnavailable) as exc:
+        print(f'{prog}: {exc}', file=sys.stderr)
+        return 2
+    return None
 
 
 def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
@@ -46,6 +64,9 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
                              'see docs/performance.md)')
     try:
         opts = parser.parse_args(remove_ros_args(argv)[1:])
+        status = prepare_process(prog, argv)
+        if status is not None:
+            return status
         rclpy.init(args=argv)
     except RCLError as exc:  # unreadable or malformed --params-file, bad --ros-args
         print(f'{prog}: invalid ROS arguments or params file: {exc}', file=sys.stderr)

@@ -302,6 +302,10 @@ def main(args: Sequence[str] | None = None) -> int:
             return 2
     # rclpy (Jazzy) installs SIGINT and SIGTERM handlers that shut the context down, so
     # both end spin() with ExternalShutdownException/KeyboardInterrupt -> close() below.
+    from . import prepare_process
+    status = prepare_process('session_recorder', ros_args)  # loopback profile, security check
+    if status is not None:
+        return status
     rclpy.init(args=['session_recorder', *ros_args])
     node = None
     status = 0

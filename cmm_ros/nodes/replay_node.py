@@ -27,6 +27,7 @@ from rclpy.qos import QoSProfile
 
 from ..bag.qos import replay_profile
 from ..bag.reader import BagReadError, bag_info, iter_messages
+from . import prepare_process
 from .recorder_node import message_class
 
 __all__ = ['BagReplay', 'main']
@@ -198,6 +199,9 @@ def main(args: Sequence[str] | None = None) -> int:
     p.add_argument('--recover', action='store_true',
                    help='play the valid part of a truncated or damaged bag')
     opts = p.parse_args(argv)
+    status = prepare_process('bag_replay', ros_args)
+    if status is not None:
+        return status
     rclpy.init(args=['bag_replay', *ros_args])
     node = None
     try:

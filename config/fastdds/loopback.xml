@@ -1,0 +1,51 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!--
+  cmm_ros default Fast DDS profile: loopback means loopback.
+
+  ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST limits whom a participant looks for, not who
+  can reach it: without this file Fast DDS binds its UDP sockets to 0.0.0.0 and a peer that
+  knows the host's address can match (and command) the stack. Here the only transports
+  are UDPv4 whitelisted to 127.0.0.1 and shared memory (useBuiltinTransports false), so
+  every socket is bound to 127.0.0.1 and nothing outside this host can reach a node.
+
+  Selected by cmm_ros/nodes/_network.py when the user has not set
+  FASTRTPS_DEFAULT_PROFILES_FILE / FASTDDS_DEFAULT_PROFILES_FILE; CMM_ROS_NETWORK=multi-host
+  turns it off (docs/security.md).
+-->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>cmm_ros_udp_loopback</transport_id>
+        <type>UDPv4</type>
+        <interfaceWhiteList>
+          <address>127.0.0.1</address>
+        </interfaceWhiteList>
+        <!-- unicast discovery probes participant ids 0..N-1 of each initial peer -->
+        <maxInitialPeersRange>64</maxInitialPeersRange>
+      </transport_descriptor>
+      <transport_descriptor>
+        <transport_id>cmm_ros_shm</transport_id>
+        <type>SHM</type>
+      </transport_descriptor>
+    </transport_descriptors>
+    <participant profile_name="cmm_ros_loopback" is_default_profile="true">
+      <rtps>
+        <builtin>
+          <!-- discovery by unicast to this host's loopback only: no multicast socket -->
+          <metatrafficUnicastLocatorList>
+            <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
+          </metatrafficUnicastLocatorList>
+          <initialPeersList>
+            <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
+          </initialPeersList>
+        </builtin>
+        <userTransports>
+          <transport_id>cmm_ros_udp_loopback</transport_id>
+          <transport_id>cmm_ros_shm</transport_id>
+        </userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
