@@ -27,6 +27,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -39,6 +40,7 @@ pytest.importorskip('rclpy')
 from cmm_ros.bag.reader import bag_info, read_joint_states, read_probe_points  # noqa: E402
 from cmm_ros.core.config import load_config  # noqa: E402
 from cmm_ros.core.kinematics import forward  # noqa: E402
+from cmm_ros.nodes._network import ENV, PROFILE_ENVS  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiprocess, pytest.mark.slow]
 
@@ -83,11 +85,20 @@ def two_hosts():
         assert not any(name in left for name in made), left
 
 
-def _env(peer: str) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_STATIC_PEERS': peer,
-                'ROS_DOMAIN_ID': DOMAIN, 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4',
+def _clean_env() -> dict[str, str]:
+    """The environment without the loopback profile conftest applied to this process."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in (*PROFILE_ENVS, ENV, '_CMM_ROS_USER_DISCOVERY_RANGE')}
+    env.update({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_DOMAIN_ID': DOMAIN,
                 'PYTHONUNBUFFERED': '1'})
+    return env
+
+
+def _env(peer: str) -> dict[str, str]:
+    """Multi-host mode (the documented switch), discovery across the link."""
+    env = _clean_env()
+    env.update({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_STATIC_PEERS': peer,
+                ENV: 'multi-host', 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'})
     return env
 
 
@@ -143,6 +154,7 @@ def test_localhost_discovery_does_not_cross_the_link(two_hosts, tmp_path) -> Non
     env = dict(_env(ADDR['a']))
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env.pop('ROS_STATIC_PEERS')
+    env.pop(ENV)
     bag = tmp_path / 'control.mcap'
     rec = recorder_proc(bag, tmp_path, ['joint_states'], env=env,
                         prefix=['ip', 'netns', 'exec', ns['b']])
@@ -157,3 +169,132 @@ def test_localhost_discovery_does_not_cross_the_link(two_hosts, tmp_path) -> Non
     assert rcs == [0, 0]
     info = bag_info(bag)
     assert info.complete and info.message_count == 0, info.topics
+
+
+# ---------------------------------------------------------------- remote injection
+
+# A participant in the second namespace that names the first one's address as a static
+# peer (what an attacker on the network does): it offers target/request and subscribes
+# to target/accepted and joint_states, then reports what it matched within ``wait`` s.
+_INTRUDER = r"""
+import json, sys, time
+opts = sys.argv[2:]
+if 'profile' in opts:  # a local participant of the stack's own kind
+    from cmm_ros.nodes._network import apply_network_profile
+    apply_network_profile()
+import rclpy
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState
+wait = float(sys.argv[1])
+rclpy.init()
+node = rclpy.create_node('intruder')
+pub = node.create_publisher(PointStamped, 'target/request', 10)
+subs = [node.create_subscription(PointStamped, 'target/accepted', lambda m: None, 10),
+        node.create_subscription(JointState, 'joint_states', lambda m: None, 10)]
+deadline = time.monotonic() + wait
+def seen():
+    return {'request_subscribers': pub.get_subscription_count(),
+            'accepted_publishers': node.count_publishers('target/accepted'),
+            'joint_states_publishers': node.count_publishers('joint_states'),
+            'nodes': sorted(n for n in node.get_node_names() if n != 'intruder')}
+while time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+    s = seen()
+    if 'stop' in opts and s['request_subscribers'] and s['joint_states_publishers']:
+        break
+print(json.dumps(seen()), flush=True)
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def _intruder(ns: str, wait: float, until_matched: bool, local: bool = False) -> dict:
+    """Run the participant in ``ns``: remote (static peer = the stack's host) or local."""
+    if local:
+        env = _clean_env()
+    else:
+        env = _env(ADDR['a'])           # a plain rclpy process, no cmm_ros hook
+        env.pop(ENV)
+    argv = ['ip', 'netns', 'exec', ns, sys.executable, '-c', _INTRUDER, str(wait)]
+    argv += (['stop'] if until_matched else []) + (['profile'] if local else [])
+    res = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=wait + 60)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _stack(ns: str, tmp_path, env: dict[str, str], tag: str):
+    prefix = ['ip', 'netns', 'exec', ns]
+    return [node_proc('workspace_guard_node', tmp_path, env=env, prefix=prefix,
+                      tag=f'guard_{tag}'),
+            node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=100.0', env=env,
+                      prefix=prefix, tag=f'sim_{tag}')]
+
+
+def _udp_sockets(ns: str, pids: list[int]) -> list[str]:
+    """Local addresses of the UDP sockets of ``pids`` (and their children) in ``ns``."""
+    out = _ip('netns', 'exec', ns, 'ss', '-ulpnH').stdout
+    found = []
+    for line in out.splitlines():
+        if any(f'pid={p},' in line for p in pids):
+            found.append(line.split()[3])
+    return found
+
+
+def _pids(procs) -> list[int]:
+    """The node processes (``ip netns exec`` execs the command, so the pid is the node's)."""
+    return [p.pid for p in procs]
+
+
+def _wait_local_match(ns: str) -> None:
+    """The stack works on its own host: a local participant (default mode) matches it."""
+    local = _intruder(ns, 30.0, until_matched=True, local=True)
+    assert local['request_subscribers'] == 1 and local['joint_states_publishers'] == 1, local
+
+
+def test_remote_participant_matches_nothing_by_default(two_hosts, tmp_path) -> None:
+    """Started as the README says (LOCALHOST, no profile of the user's), every DDS socket
+    of the nodes is on 127.0.0.1 and a static-peer intruder in the other namespace
+    discovers no node and matches no topic; a local participant does."""
+    ns, _ = two_hosts
+    env = _clean_env()              # what `make` gives: LOCALHOST, CMM_ROS_NETWORK unset
+    procs = _stack(ns['a'], tmp_path, env, 'default')
+    try:
+        _wait_local_match(ns['a'])
+        socks = _udp_sockets(ns['a'], _pids(procs))
+        assert socks and all(s.startswith('127.0.0.1:') for s in socks), socks
+        seen = _intruder(ns['b'], 8.0, until_matched=False)   # multi-host case: ~2 s
+        for p in procs:
+            assert p.alive(), p.output()[-1500:]
+    finally:
+        rcs = [p.stop() for p in procs]
+    print(f'netns default: node sockets {socks}; intruder saw {seen}')
+    assert seen == {'request_subscribers': 0, 'accepted_publishers': 0,
+                    'joint_states_publishers': 0, 'nodes': []}, seen
+    assert rcs == [0, 0]
+
+
+@pytest.mark.parametrize('mode', ['multi-host', 'rmw-localhost'])
+def test_remote_participant_matches_everything_in_multi_host_mode(two_hosts, tmp_path,
+                                                                  mode) -> None:
+    """CMM_ROS_NETWORK=multi-host lifts the profile: the same intruder matches the guard's
+    request topic and the driver's joint_states. ``rmw-localhost`` (multi-host switch with
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, i.e. no profile) is the issue's measurement:
+    LOCALHOST alone does not keep a static peer out."""
+    ns, _ = two_hosts
+    env = _clean_env()
+    env[ENV] = 'multi-host'
+    env['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
+    if mode == 'multi-host':
+        env.update({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_STATIC_PEERS': ADDR['b']})
+    procs = _stack(ns['a'], tmp_path, env, mode)
+    try:
+        seen = _intruder(ns['b'], 40.0, until_matched=True)
+        socks = _udp_sockets(ns['a'], _pids(procs))
+        for p in procs:
+            assert p.alive(), p.output()[-1500:]
+    finally:
+        rcs = [p.stop() for p in procs]
+    print(f'netns {mode}: node sockets {socks}; intruder saw {seen}')
+    assert seen['request_subscribers'] == 1 and seen['joint_states_publishers'] == 1, seen
+    assert any(not s.startswith('127.0.0.1:') for s in socks), socks
+    assert rcs == [0, 0]

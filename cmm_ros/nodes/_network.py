@@ -108,10 +108,11 @@ def apply_network_profile(environ: MutableMapping[str, str] | None = None) -> st
                         Path(env[k]).parent.name == 'fastdds':
                     del env[k]
             saved = env.pop(_SAVED_RANGE_ENV)
-            if saved:
-                env[RANGE_ENV] = saved
-            else:
-                env.pop(RANGE_ENV, None)
+            if env.get(RANGE_ENV) == 'SYSTEM_DEFAULT':  # ours, not set again by the user
+                if saved:
+                    env[RANGE_ENV] = saved
+                else:
+                    env.pop(RANGE_ENV, None)
         return 'multi-host'
     if user is not None and (ours is None or Path(user) != Path(ours)):
         return f'user profile {user}'

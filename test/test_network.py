@@ -1,0 +1,123 @@
+"""Loopback means loopback (the shipped Fast DDS profile) and refused DDS security.
+
+The two-namespace tests (remote participant) are in test_netns.py; here: the mode
+logic of :mod:`cmm_ros.nodes._network`, the sockets of a real executable on this host
+(``ss -ulpn``), and the one-line refusal of an SROS2 enclave on the PyPI Fast DDS.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import xml.etree.ElementTree as ET
+
+import pytest
+from _faults import exe, node_proc
+from conftest import REPO, wait_for
+
+from cmm_ros.nodes._network import ENV, NetworkConfigError, apply_network_profile, loopback_profile
+from cmm_ros.nodes._security import fastdds_has_security, fastdds_library, security_requested
+
+NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
+
+
+def test_profile_whitelists_loopback_and_shm_only() -> None:
+    root = ET.parse(REPO / 'config' / 'fastdds' / 'loopback.xml').getroot()
+    descs = root.findall(f'.//{NS}transport_descriptor')
+    kinds = {d.find(f'{NS}transport_id').text: d.find(f'{NS}type').text for d in descs}
+    assert sorted(kinds.values()) == ['SHM', 'UDPv4']
+    udp = next(d for d in descs if d.find(f'{NS}type').text == 'UDPv4')
+    assert [a.text for a in udp.findall(f'{NS}interfaceWhiteList/{NS}address')] == ['127.0.0.1']
+    part = root.find(f'.//{NS}participant')
+    assert part.get('is_default_profile') == 'true'
+    assert part.find(f'{NS}rtps/{NS}useBuiltinTransports').text == 'false'
+    assert sorted(t.text for t in part.findall(f'{NS}rtps/{NS}userTransports/{NS}transport_id')
+                  ) == sorted(kinds)
+
+
+def test_modes() -> None:
+    ours = str(loopback_profile())
+    env = {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+    assert apply_network_profile(env).startswith('loopback')
+    assert env['FASTRTPS_DEFAULT_PROFILES_FILE'] == ours
+    # rmw_fastrtps adds its own unwhitelisted UDP transport for LOCALHOST: range handed to XML
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SYSTEM_DEFAULT'
+    assert apply_network_profile(env).startswith('loopback')        # idempotent
+    child = dict(env, **{ENV: 'multi-host'})                        # a multi-host child
+    assert apply_network_profile(child) == 'multi-host'
+    assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in child
+    assert child['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    user = {'FASTDDS_DEFAULT_PROFILES_FILE': '/etc/mine.xml'}       # the user's profile wins
+    assert apply_network_profile(user) == 'user profile /etc/mine.xml'
+    assert user == {'FASTDDS_DEFAULT_PROFILES_FILE': '/etc/mine.xml'}
+    with pytest.raises(NetworkConfigError, match='CMM_ROS_NETWORK=.*not one of'):
+        apply_network_profile({ENV: 'everywhere'})
+
+
+def _clean_env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE', ENV,
+                        '_CMM_ROS_USER_DISCOVERY_RANGE')}
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    return env
+
+
+def _udp(pid: int) -> list[str]:
+    out = subprocess.run(['ss', '-ulpnH'], capture_output=True, text=True, timeout=10).stdout
+    return [ln.split()[3] for ln in out.splitlines() if f'pid={pid},' in ln]
+
+
+@pytest.mark.ros
+@pytest.mark.multiprocess
+@pytest.mark.skipif(shutil.which('ss') is None, reason='ss (iproute2) is not installed')
+@pytest.mark.parametrize('network', ['loopback', 'multi-host'])
+def test_executable_sockets(tmp_path, network) -> None:
+    """Started as the README says, a node's UDP sockets are all on 127.0.0.1; in multi-host
+    mode (the control) rmw_fastrtps binds 0.0.0.0, so the check can fail."""
+    env = _clean_env()
+    if network == 'multi-host':
+        env[ENV] = 'multi-host'
+    p = node_proc('workspace_guard_node', tmp_path, env=env, tag=f'guard_{network}')
+    try:
+        # participant up: discovery (2 ports), user unicast and send sockets
+        wait_for(lambda: len(_udp(p.pid)) >= 3, 30.0, None, 'the node\'s UDP sockets')
+        socks = _udp(p.pid)
+        assert p.alive(), p.output()[-1500:]
+    finally:
+        assert p.stop() == 0, p.output()[-1500:]
+    print(f'{network}: {socks}')
+    on_loopback = all(s.startswith('127.0.0.1:') for s in socks)
+    assert on_loopback == (network == 'loopback'), socks
+
+
+def test_security_request_detection() -> None:
+    assert security_requested({}) is None
+    assert security_requested({'ROS_SECURITY_ENABLE': 'true'}) == 'ROS_SECURITY_ENABLE=true'
+    assert security_requested({}, ['x', '--ros-args', '--enclave', '/cmm/guard']) == \
+        '--enclave /cmm/guard'
+    lib = fastdds_library()
+    assert lib is not None and lib.name.startswith('libfast')
+    # the PyPI Fast DDS is built without the plugins (a Fast DDS with them holds the id)
+    assert not fastdds_has_security(lib)
+
+
+@pytest.mark.parametrize('how', ['env', 'enclave'])
+@pytest.mark.parametrize('name', ['workspace_guard_node', 'bag_replay', 'session_recorder'])
+def test_security_without_plugins_is_one_line_exit_2(tmp_path, how, name) -> None:
+    env = _clean_env()
+    args = [exe(name)]
+    if name == 'bag_replay':
+        args.append(str(REPO / 'bags' / 'sample.mcap'))
+    elif name == 'session_recorder':
+        args.append(str(tmp_path / 'x.mcap'))
+    if how == 'env':
+        env.update(ROS_SECURITY_ENABLE='true', ROS_SECURITY_KEYSTORE=str(tmp_path))
+    else:
+        args += ['--ros-args', '--enclave', '/cmm/workspace_guard_node']
+    res = subprocess.run(args, env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'security plugins' in lines[0], res.stderr
+    assert 'Traceback' not in res.stderr
+    assert not (tmp_path / 'x.mcap').exists()
