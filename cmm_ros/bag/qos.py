@@ -30,6 +30,8 @@ from typing import Any
 
 import yaml
 
+from ..core._yaml import safe_load_text
+
 __all__ = ['QosError', 'INFINITE_DURATION', 'profile_to_dict', 'dump_qos_profiles',
            'parse_qos_profiles', 'profile_from_dict', 'replay_profile']
 
@@ -127,7 +129,7 @@ def parse_qos_profiles(text: str | bytes | None) -> list[dict[str, Any]]:
     if not text.strip():
         return []
     try:
-        doc = yaml.safe_load(text)
+        doc = safe_load_text(text)
     except yaml.YAMLError as exc:
         raise QosError(f'offered_qos_profiles is not valid YAML: {exc}') from exc
     if not isinstance(doc, list) or not all(isinstance(d, Mapping) for d in doc):

@@ -8,11 +8,23 @@ complete chunk before the damage is used (``BagInfo.complete`` is then False and
 
 ``JointState``, ``PointStamped`` and ``PoseWithCovarianceStamped`` payloads are
 decoded in batches with numpy (:mod:`._cdr`), not one Python object per message.
+
+Hostile files: only regular files are opened (a FIFO or device is refused before any
+blocking open); chunks are decompressed here, not by ``mcap``, after checking their
+declared uncompressed size against :class:`Limits` and with a decompressor bounded by
+it (a chunk that inflates past what it declares is refused); every message is checked
+against the message-size cap; CRCs are verified. With ``recover=True`` a bad chunk
+(CRC, decompression, size) is skipped and reading goes on through the chunk index
+(or the stream, for a file without summary); each skip is appended to ``skipped``.
 """
 
 from __future__ import annotations
 
+import heapq
+import io
 import os
+import stat
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,16 +32,20 @@ from typing import Any
 
 import numpy as np
 import yaml
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from numpy.typing import NDArray
 
+from ..core._yaml import YamlAliasError, safe_load_text
 from . import _cdr
 from .qos import QosError, parse_qos_profiles
 from .writer import ROSBAG2_METADATA_NAME, SESSION_METADATA_NAME
 
-__all__ = ['BagReadError', 'TopicInfo', 'BagInfo', 'RawMessage', 'JointStates', 'ProbePoints',
+__all__ = ['Limits', 'DEFAULT_LIMITS', 'BagReadError', 'TopicInfo', 'BagInfo', 'RawMessage',
+           'JointStates', 'ProbePoints',
            'ProbePoses', 'bag_info', 'iter_messages', 'read_joint_states', 'read_probe_points',
            'read_probe_poses', 'LEG_NAMES']
 
@@ -44,6 +60,43 @@ class BagReadError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class Limits:
+    """Caps applied before decompressing a chunk or handing a message on.
+
+    Attributes
+    ----------
+    max_chunk_bytes : int, bytes
+        Largest uncompressed chunk accepted (the recorder writes 256 KiB chunks).
+    max_message_bytes : int, bytes
+        Largest message accepted (a 1 kHz JointState is ~100 B).
+    """
+
+    max_chunk_bytes: int = 64 * 2**20
+    max_message_bytes: int = 16 * 2**20
+
+    def __post_init__(self) -> None:
+        for name in ('max_chunk_bytes', 'max_message_bytes'):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v > 0):
+                raise ValueError(f'{name} must be a positive integer, got {v!r}')
+
+    @classmethod
+    def from_mib(cls, chunk_mib: float | None = None, message_mib: float | None = None
+                 ) -> Limits:
+        """From MiB figures (command-line flags); None keeps the default."""
+        d = cls()
+        return cls(int(chunk_mib * 2**20) if chunk_mib is not None else d.max_chunk_bytes,
+                   int(message_mib * 2**20) if message_mib is not None else d.max_message_bytes)
+
+
+DEFAULT_LIMITS = Limits()
+
+
+class _BadChunk(Exception):
+    """One chunk that cannot be used (CRC, decompression, size); recover skips it."""
+
+
+@dataclass(frozen=True)
 class TopicInfo:
     """One recorded topic."""
 
@@ -53,6 +106,8 @@ class TopicInfo:
     offered_qos_profiles: list[dict[str, Any]]
     type_hash: str
     message_encoding: str = 'cdr'
+    schema_encoding: str = ''
+    schema_text: str = ''
 
 
 @dataclass
@@ -72,6 +127,8 @@ class BagInfo:
     rosbag2_metadata: dict[str, Any] | None
     error: str | None = None
     metadata_names: list[str] = field(default_factory=list)
+    crc_verified: bool = False
+    skipped: list[str] = field(default_factory=list)
 
     @property
     def duration_s(self) -> float:
@@ -101,16 +158,36 @@ def _open(path: str | os.PathLike[str]) -> tuple[Path, Any]:
             raise BagReadError(f'{p} is a directory with {len(found)} .mcap files; give one file')
         p = found[0]
     try:
-        f = open(p, 'rb')  # noqa: SIM115
+        st = p.stat()
     except FileNotFoundError:
         raise BagReadError(f'{p}: no such bag file') from None
     except OSError as exc:
         raise BagReadError(f'{p}: cannot open: {exc.strerror}') from None
+    if not stat.S_ISREG(st.st_mode):
+        raise BagReadError(f'{p} is not a regular file ({_kind(st.st_mode)}); refusing to read it')
+    try:
+        # O_NONBLOCK: if the path was swapped for a FIFO after stat(), open() cannot hang
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, 'O_CLOEXEC', 0))
+    except OSError as exc:
+        raise BagReadError(f'{p}: cannot open: {exc.strerror}') from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise BagReadError(f'{p} is not a regular file; refusing to read it')
+    os.set_blocking(fd, True)
+    f = os.fdopen(fd, 'rb')
     head = f.read(8)
     if head != _MAGIC:
         f.close()
         raise BagReadError(f'{p} is not an MCAP file (starts with {head!r})')
     return p, f
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISFIFO, 'a FIFO'), (stat.S_ISCHR, 'a character device'),
+                       (stat.S_ISBLK, 'a block device'), (stat.S_ISSOCK, 'a socket')):
+        if test(mode):
+            return name
+    return 'not a regular file'
 
 
 def _is_complete(f: Any) -> bool:
@@ -124,33 +201,114 @@ def _is_complete(f: Any) -> bool:
     return bool(ok)
 
 
-class _Stream:
-    """Records of a possibly truncated file, stopping cleanly at the damage."""
+def _decompress(chunk: Chunk, limits: Limits) -> bytes:
+    """The chunk's records, decompressed with a bound; raises :class:`_BadChunk`."""
+    size = int(chunk.uncompressed_size)
+    if size > limits.max_chunk_bytes:
+        raise _BadChunk(f'declares {size} bytes uncompressed, over the limit of '
+                        f'{limits.max_chunk_bytes} (--max-chunk-mib)')
+    try:
+        if chunk.compression == 'zstd':
+            import zstandard
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data)) as r:
+                data = r.read(size + 1)
+        elif chunk.compression == 'lz4':
+            import lz4.frame
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size + 1)
+        elif chunk.compression == '':
+            data = bytes(chunk.data)
+        else:
+            raise _BadChunk(f'unknown compression {chunk.compression!r}')
+    except _BadChunk:
+        raise
+    except Exception as exc:  # zstd/lz4 errors on damaged data
+        raise _BadChunk(f'does not decompress ({type(exc).__name__}: {exc})') from None
+    if len(data) != size:
+        raise _BadChunk(f'decompresses to {"more" if len(data) > size else len(data)} bytes, '
+                        f'not the {size} it declares')
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _BadChunk('CRC mismatch')
+    return data
 
-    def __init__(self, f: Any):
+
+def _chunk_records(chunk: Chunk, limits: Limits) -> list[Any]:
+    """Schema, Channel and Message records of one chunk (bounded, CRC-checked)."""
+    data = _decompress(chunk, limits)
+    plain = Chunk(compression='', data=data, message_end_time=chunk.message_end_time,
+                  message_start_time=chunk.message_start_time, uncompressed_crc=0,
+                  uncompressed_size=len(data))
+    try:
+        recs = breakup_chunk(plain, validate_crc=False)
+    except Exception as exc:
+        raise _BadChunk(f'malformed records ({type(exc).__name__}: {exc})') from None
+    for r in recs:
+        _check_message(r, limits)
+    return recs
+
+
+def _check_message(rec: Any, limits: Limits) -> None:
+    if isinstance(rec, Message) and len(rec.data) > limits.max_message_bytes:
+        raise _BadChunk(f'holds a message of {len(rec.data)} bytes on channel {rec.channel_id}, '
+                        f'over the limit of {limits.max_message_bytes} (--max-message-mib)')
+
+
+def _record_limit(limits: Limits) -> int:
+    return max(limits.max_chunk_bytes, limits.max_message_bytes) + 2**20
+
+
+class _Stream:
+    """Records of a possibly truncated file, stopping cleanly at the damage.
+
+    A chunk that is bad in itself (CRC, decompression, size) is skipped when
+    ``recover`` (reading goes on with the next record) and raises otherwise.
+    """
+
+    def __init__(self, f: Any, limits: Limits = DEFAULT_LIMITS, recover: bool = True,
+                 skipped: list[str] | None = None):
         self.f = f
         self.error: str | None = None
         self.complete = False
         self.chunks = 0
+        self.limits = limits
+        self.recover = recover
+        self.skipped = skipped if skipped is not None else []
 
     def records(self) -> Iterator[Any]:
         self.f.seek(0)
-        reader = StreamReader(self.f, skip_magic=False, emit_chunks=True, validate_crcs=True)
+        reader = StreamReader(self.f, skip_magic=False, emit_chunks=True, validate_crcs=True,
+                              record_size_limit=_record_limit(self.limits))
         it = reader.records
         while True:
+            offset = self.f.tell()
             try:
                 rec = next(it)
-                inner = breakup_chunk(rec, validate_crc=True) if isinstance(rec, Chunk) else [rec]
             except StopIteration:
                 self.complete = True
                 return
-            except Exception as exc:  # EndOfFile, bad lengths, zstd errors...
+            except Exception as exc:  # EndOfFile, bad lengths, data-section CRC...
                 self.error = (f'reading stopped at byte {self.f.tell()}: '
                               f'{type(exc).__name__}: {exc}'.rstrip(': '))
                 return
             if isinstance(rec, Chunk):
                 self.chunks += 1
-            yield from inner
+                try:
+                    inner = _chunk_records(rec, self.limits)
+                except _BadChunk as exc:
+                    what = f'chunk {self.chunks} (near byte {offset}) {exc}'
+                    if not self.recover:
+                        raise BagReadError(f'{getattr(self.f, "name", "bag")}: {what}') from None
+                    self.skipped.append(what)
+                    continue
+                yield from inner
+            else:
+                try:
+                    _check_message(rec, self.limits)
+                except _BadChunk as exc:
+                    if not self.recover:
+                        raise BagReadError(f'message record {exc}') from None
+                    self.skipped.append(f'message record near byte {offset} {exc}')
+                    continue
+                yield rec
 
 
 def _damaged(p: Path) -> BagReadError:
@@ -159,25 +317,45 @@ def _damaged(p: Path) -> BagReadError:
         'Read its complete chunks with recover=True (cmm: --recover).')
 
 
+def _yaml_doc(text: str, what: str) -> Any:
+    try:
+        return safe_load_text(text)
+    except YamlAliasError as exc:
+        raise BagReadError(f'{what} metadata refused: {exc}') from None
+    except yaml.YAMLError as exc:
+        raise BagReadError(f'{what} metadata is not valid YAML: {exc}') from None
+
+
 def _session_from_metadata(md: dict[str, str]) -> dict[str, Any] | None:
     text = md.get('yaml')
     if text is None:
         return None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise BagReadError(f'{SESSION_METADATA_NAME} metadata is not valid YAML: {exc}') from exc
+    doc = _yaml_doc(text, SESSION_METADATA_NAME)
     return doc if isinstance(doc, dict) else {'value': doc}
+
+
+def _rosbag2_from_metadata(md: dict[str, str]) -> Any:
+    return _yaml_doc(md.get('serialized_metadata', '') or '{}', ROSBAG2_METADATA_NAME)
 
 
 def _qos(meta: dict[str, str]) -> list[dict[str, Any]]:
     try:
         return parse_qos_profiles(meta.get('offered_qos_profiles', ''))
-    except QosError:
+    except (QosError, YamlAliasError, yaml.YAMLError):
         return []
 
 
-def bag_info(path: str | os.PathLike[str], *, recover: bool = False) -> BagInfo:
+def _topic_info(ch: Channel, schema: Schema | None, count: int) -> TopicInfo:
+    text = ''
+    if schema is not None:
+        text = bytes(schema.data).decode('utf-8', errors='replace')
+    return TopicInfo(ch.topic, schema.name if schema else '', count, _qos(ch.metadata),
+                     ch.metadata.get('topic_type_hash', ''), ch.message_encoding,
+                     schema.encoding if schema else '', text)
+
+
+def bag_info(path: str | os.PathLike[str], *, recover: bool = False, verify: bool = False,
+             limits: Limits = DEFAULT_LIMITS) -> BagInfo:
     """Topics, types, counts, times and the embedded configuration of a bag.
 
     Parameters
@@ -185,26 +363,49 @@ def bag_info(path: str | os.PathLike[str], *, recover: bool = False) -> BagInfo:
     path : path
         ``.mcap`` file (or a rosbag2 directory holding exactly one).
     recover : bool
-        Accept a truncated file and report what its complete chunks hold.
+        Accept a truncated file and report what its complete chunks hold; skip bad
+        chunks (listed in ``BagInfo.skipped``).
+    verify : bool
+        Also read every chunk of a complete file (bounded decompression, CRC, size
+        caps): ``BagInfo.crc_verified`` says whether that was done. A truncated file
+        is always read in full, so it is always verified.
+    limits : Limits
 
     Raises
     ------
     BagReadError
-        Missing/non-MCAP file, or a truncated one without ``recover``.
+        Missing/non-MCAP/non-regular file, a truncated one without ``recover``, a bad
+        chunk (with ``verify``) without ``recover``.
     """
     p, f = _open(path)
     with f:
         if _is_complete(f):
             try:
-                return _info_from_summary(p, f)
+                info = _info_from_summary(p, f)
             except BagReadError:
                 raise
             except Exception as exc:
                 if not recover:
                     raise BagReadError(f'{p}: corrupt summary ({exc}); try recover=True') from exc
+            else:
+                if verify:
+                    summary = _read_summary(p, f)
+                    if _has_index(summary):
+                        for _ in _indexed_messages(p, f, None, None, None, recover,
+                                                   info.skipped, limits, decode=False,
+                                                   summary=summary):
+                            pass
+                    else:
+                        for _ in _Stream(f, limits, recover, info.skipped).records():
+                            pass
+                    info.crc_verified = True
+                    if info.skipped:
+                        info.complete = False
+                        info.error = f'{len(info.skipped)} bad chunk(s) skipped'
+                return info
         elif not recover:
             raise _damaged(p)
-        return _info_from_stream(p, f)
+        return _info_from_stream(p, f, limits)
 
 
 def _info_from_summary(p: Path, f: Any) -> BagInfo:
@@ -216,11 +417,8 @@ def _info_from_summary(p: Path, f: Any) -> BagInfo:
     stats = summary.statistics
     topics = {}
     for cid, ch in summary.channels.items():
-        schema = summary.schemas.get(ch.schema_id)
-        topics[ch.topic] = TopicInfo(ch.topic, schema.name if schema else '',
-                                     int(stats.channel_message_counts.get(cid, 0)),
-                                     _qos(ch.metadata), ch.metadata.get('topic_type_hash', ''),
-                                     ch.message_encoding)
+        topics[ch.topic] = _topic_info(ch, summary.schemas.get(ch.schema_id),
+                                       int(stats.channel_message_counts.get(cid, 0)))
     session = rosbag2 = None
     names = []
     for md in reader.iter_metadata():
@@ -228,14 +426,15 @@ def _info_from_summary(p: Path, f: Any) -> BagInfo:
         if md.name == SESSION_METADATA_NAME:
             session = _session_from_metadata(md.metadata)
         elif md.name == ROSBAG2_METADATA_NAME:
-            rosbag2 = yaml.safe_load(md.metadata.get('serialized_metadata', '') or '{}')
+            rosbag2 = _rosbag2_from_metadata(md.metadata)
     return BagInfo(p, True, header.profile, header.library, topics, int(stats.message_count),
                    int(stats.message_start_time), int(stats.message_end_time),
                    int(stats.chunk_count), session, rosbag2, None, names)
 
 
-def _info_from_stream(p: Path, f: Any) -> BagInfo:
-    stream = _Stream(f)
+def _info_from_stream(p: Path, f: Any, limits: Limits = DEFAULT_LIMITS) -> BagInfo:
+    skipped: list[str] = []
+    stream = _Stream(f, limits, recover=True, skipped=skipped)
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     counts: dict[int, int] = {}
@@ -257,19 +456,19 @@ def _info_from_stream(p: Path, f: Any) -> BagInfo:
             if rec.name == SESSION_METADATA_NAME:
                 session = _session_from_metadata(rec.metadata)
             elif rec.name == ROSBAG2_METADATA_NAME:
-                rosbag2 = yaml.safe_load(rec.metadata.get('serialized_metadata', '') or '{}')
+                rosbag2 = _rosbag2_from_metadata(rec.metadata)
         elif isinstance(rec, Header):
             profile, library = rec.profile, rec.library
     chunks = stream.chunks
     topics = {}
     for cid, ch in channels.items():
-        schema = schemas.get(ch.schema_id)
-        topics[ch.topic] = TopicInfo(ch.topic, schema.name if schema else '', counts.get(cid, 0),
-                                     _qos(ch.metadata), ch.metadata.get('topic_type_hash', ''),
-                                     ch.message_encoding)
-    return BagInfo(p, stream.complete and stream.error is None, profile, library, topics,
+        topics[ch.topic] = _topic_info(ch, schemas.get(ch.schema_id), counts.get(cid, 0))
+    error = stream.error
+    if skipped and error is None:
+        error = f'{len(skipped)} bad chunk(s) skipped'
+    return BagInfo(p, stream.complete and error is None, profile, library, topics,
                    sum(counts.values()), start or 0, end or 0, chunks, session, rosbag2,
-                   stream.error, names)
+                   error, names, True, skipped)
 
 
 def _norm_topics(topics: Sequence[str] | str | None) -> set[str] | None:
@@ -280,10 +479,100 @@ def _norm_topics(topics: Sequence[str] | str | None) -> set[str] | None:
     return {t if t.startswith('/') else '/' + t for t in topics}
 
 
+def _read_chunk_at(f: Any, offset: int, length: int, limits: Limits) -> Chunk:
+    """The Chunk record at ``offset`` (from the chunk index); raises :class:`_BadChunk`."""
+    if length > _record_limit(limits):
+        raise _BadChunk(f'record of {length} bytes over the limit')
+    f.seek(offset)
+    raw = f.read(length)
+    if len(raw) != length:
+        raise _BadChunk('runs past the end of the file')
+    if raw[0] != Opcode.CHUNK:
+        raise _BadChunk('the chunk index does not point at a chunk')
+    body_len = int.from_bytes(raw[1:9], 'little')
+    if body_len != length - 9:
+        raise _BadChunk(f'record length {body_len} disagrees with the chunk index ({length - 9})')
+    try:
+        return Chunk.read(ReadDataStream(io.BytesIO(raw[9:])))
+    except Exception as exc:
+        raise _BadChunk(f'unreadable ({type(exc).__name__}: {exc})') from None
+
+
+def _read_summary(p: Path, f: Any) -> Any:
+    try:
+        summary = make_reader(f, validate_crcs=True).get_summary()
+    except Exception as exc:
+        raise BagReadError(f'{p}: corrupt summary ({type(exc).__name__}: {exc}); '
+                           'try --recover') from None
+    if summary is None:
+        raise BagReadError(f'{p} has no summary section; try --recover')
+    return summary
+
+
+def _has_index(summary: Any) -> bool:
+    """Whether the chunk index covers the file (else it must be streamed)."""
+    n = summary.statistics.message_count if summary.statistics is not None else None
+    return bool(summary.chunk_indexes) or n == 0
+
+
+def _indexed_messages(p: Path, f: Any, wanted: set[str] | None, start_ns: int | None,
+                      end_ns: int | None, recover: bool, skipped: list[str], limits: Limits,
+                      decode: bool = True, summary: Any = None) -> Iterator[RawMessage]:
+    """Messages of a complete file in log-time order, chunk by chunk through the index."""
+    if summary is None:
+        summary = _read_summary(p, f)
+    channels = dict(summary.channels)
+    schemas = dict(summary.schemas)
+    want_ids = None if wanted is None else {c for c, ch in channels.items() if ch.topic in wanted}
+    indexes = sorted(summary.chunk_indexes,
+                     key=lambda ci: (ci.message_start_time, ci.chunk_start_offset))
+    heap: list[tuple[int, int, RawMessage]] = []
+    order = 0
+    for n, ci in enumerate(indexes, 1):
+        if (end_ns is not None and ci.message_start_time >= end_ns) or (
+                start_ns is not None and ci.message_end_time < start_ns):
+            continue
+        while heap and heap[0][0] < ci.message_start_time:
+            yield heapq.heappop(heap)[2]
+        try:
+            chunk = _read_chunk_at(f, ci.chunk_start_offset, ci.chunk_length, limits)
+            recs = _chunk_records(chunk, limits)
+        except _BadChunk as exc:
+            what = f'chunk {n} of {len(indexes)} (at byte {ci.chunk_start_offset}) {exc}'
+            if not recover:
+                raise BagReadError(f'{p}: {what}; --recover skips it') from None
+            skipped.append(what)
+            continue
+        if not decode:
+            continue
+        for rec in recs:
+            if isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+            elif isinstance(rec, Channel):
+                channels.setdefault(rec.id, rec)
+            elif isinstance(rec, Message):
+                if want_ids is not None and rec.channel_id not in want_ids:
+                    continue
+                if (start_ns is not None and rec.log_time < start_ns) or (
+                        end_ns is not None and rec.log_time >= end_ns):
+                    continue
+                ch = channels.get(rec.channel_id)
+                if ch is None:
+                    continue
+                sc = schemas.get(ch.schema_id)
+                order += 1
+                heapq.heappush(heap, (rec.log_time, order, RawMessage(
+                    ch.topic, sc.name if sc else '', rec.log_time, rec.publish_time,
+                    rec.sequence, rec.data)))
+    while heap:
+        yield heapq.heappop(heap)[2]
+
+
 def iter_messages(path: str | os.PathLike[str], topics: Sequence[str] | str | None = None, *,
                   recover: bool = False, start_ns: int | None = None,
-                  end_ns: int | None = None) -> Iterator[RawMessage]:
-    """Messages in log-time order (with ``recover``: file order, up to the damage).
+                  end_ns: int | None = None, limits: Limits = DEFAULT_LIMITS,
+                  skipped: list[str] | None = None) -> Iterator[RawMessage]:
+    """Messages in log-time order (truncated file with ``recover``: file order).
 
     Parameters
     ----------
@@ -291,29 +580,37 @@ def iter_messages(path: str | os.PathLike[str], topics: Sequence[str] | str | No
         Only these topics (leading ``/`` optional).
     start_ns, end_ns : int, optional
         Log-time window [start, end).
+    recover : bool
+        Skip bad chunks (each appended to ``skipped``) and read a truncated file up to
+        its damage; without it a bad chunk raises :class:`BagReadError`.
+    limits : Limits
+        Chunk and message size caps.
+    skipped : list, optional
+        Receives one line per skipped chunk.
     """
     wanted = _norm_topics(topics)
+    skipped = skipped if skipped is not None else []
     p, f = _open(path)
     with f:
-        if not recover and _is_complete(f):
-            reader = make_reader(f, validate_crcs=True)
+        summary = None
+        complete = _is_complete(f)
+        if complete:
             try:
-                it = reader.iter_messages(topics=list(wanted) if wanted is not None else None,
-                                          starting_at=start_ns, ending_before=end_ns,
-                                          log_time_order=True)
-                for schema, channel, msg in it:
-                    yield RawMessage(channel.topic, schema.name if schema else '', msg.log_time,
-                                     msg.publish_time, msg.sequence, msg.data)
-                return
-            except Exception as exc:
-                raise BagReadError(f'{p}: corrupt data ({type(exc).__name__}: {exc}); '
-                                   'try recover=True') from exc
-        elif not recover:
+                summary = _read_summary(p, f)
+            except BagReadError:
+                if not recover:
+                    raise
+        if summary is not None and _has_index(summary):
+            yield from _indexed_messages(p, f, wanted, start_ns, end_ns, recover, skipped,
+                                         limits, summary=summary)
+            return
+        if not (recover or (complete and summary is not None)):
             raise _damaged(p)
-        # recover: stream the file in write order, stopping at the first damaged record
+        # no usable index: stream the file in write order, stopping at the first damaged
+        # record (a complete file without chunk index is streamed without --recover)
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
-        for rec in _Stream(f).records():
+        for rec in _Stream(f, limits, recover=recover, skipped=skipped).records():
             if isinstance(rec, Message):
                 ch = channels.get(rec.channel_id)
                 if ch is None or (wanted is not None and ch.topic not in wanted):

@@ -33,6 +33,7 @@ from typing import IO, Any
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from ..core._yaml import NoAliasDumper
 from .qos import dump_qos_profiles
 from .schemas import message_definition, normalize_type, type_hash
 
@@ -290,7 +291,8 @@ class BagWriter:
         if self.closed:
             return
         try:
-            meta = yaml.safe_dump(self.bag_metadata(), sort_keys=False, default_flow_style=False)
+            meta = yaml.dump(self.bag_metadata(), Dumper=NoAliasDumper, sort_keys=False,
+                              default_flow_style=False)
             self._writer.add_metadata(ROSBAG2_METADATA_NAME, {'serialized_metadata': meta})
             self._writer.finish()
             self._file.flush()
@@ -328,7 +330,8 @@ class BagWriter:
 def session_metadata(config: Mapping[str, Any]) -> dict[str, str]:
     """The ``cmm_ros.session`` metadata record (MCAP metadata is str -> str)."""
     try:
-        text = yaml.safe_dump(_plain(config), sort_keys=False, default_flow_style=False)
+        text = yaml.dump(_plain(config), Dumper=NoAliasDumper, sort_keys=False,
+                         default_flow_style=False)
     except yaml.YAMLError as exc:
         raise ValueError(f'session_config is not YAML-serialisable: {exc}') from exc
     return {'format': 'cmm_ros.session/1', 'yaml': text}
