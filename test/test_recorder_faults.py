@@ -285,7 +285,12 @@ def test_replay_of_damaged_bag_clear_error_or_valid_part(ros_context, damaged) -
             ex.shutdown()
         assert replay.error is None and replay.published == {'/joint_states': len(valid)}
         np.testing.assert_array_equal([m.position[0] for m in got], valid.position[:, 0])
-        np.testing.assert_array_equal(valid.position, full.position[:len(valid)])
+        # what is played is recorded data: the truncated file's prefix, or (one corrupt
+        # chunk skipped) everything but that chunk
+        idx = np.searchsorted(full.stamp_ns, valid.stamp_ns)
+        np.testing.assert_array_equal(full.stamp_ns[idx], valid.stamp_ns)
+        np.testing.assert_array_equal(valid.position, full.position[idx])
+        assert bool(replay.skipped) == (bag == corrupt), replay.skipped
 
 
 def test_replay_executable_damaged_bag(damaged, tmp_path) -> None:
@@ -297,14 +302,16 @@ def test_replay_executable_damaged_bag(damaged, tmp_path) -> None:
     assert 'truncated' in res.stderr and '--recover' in res.stderr
     res = subprocess.run([exe('bag_replay'), str(corrupt), '--rate', '50'], capture_output=True,
                          text=True, timeout=60, env=env)
-    assert res.returncode == 1 and 'corrupt' in res.stderr, res.stderr
+    assert res.returncode == 2 and 'corrupt' in res.stderr and '--recover' in res.stderr, \
+        res.stderr
     for bag in (cut, corrupt):
         n_valid = len(read_joint_states(bag, recover=True))
         res = subprocess.run([exe('bag_replay'), str(bag), '--recover', '--rate', '50',
                               '--topics', 'joint_states'], capture_output=True, text=True,
                              timeout=60, env=env)
         assert res.returncode == 0, res.stderr
-        assert f"published {{'/joint_states': {n_valid}}}" in res.stderr, res.stderr
+        assert f'/joint_states: published {n_valid} ' in res.stderr, res.stderr
+        assert ('skipped chunk' in res.stderr) == (bag == corrupt), res.stderr
 
 
 def test_reprocess_damaged_bag_clear_error_or_valid_part(damaged, tmp_path) -> None:

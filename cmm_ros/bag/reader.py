@@ -205,7 +205,7 @@ def _decompress(chunk: Chunk, limits: Limits) -> bytes:
     """The chunk's records, decompressed with a bound; raises :class:`_BadChunk`."""
     size = int(chunk.uncompressed_size)
     if size > limits.max_chunk_bytes:
-        raise _BadChunk(f'declares {size} bytes uncompressed, over the limit of '
+        raise _BadChunk(f'is refused: declares {size} bytes uncompressed, over the limit of '
                         f'{limits.max_chunk_bytes} (--max-chunk-mib)')
     try:
         if chunk.compression == 'zstd':
@@ -218,16 +218,17 @@ def _decompress(chunk: Chunk, limits: Limits) -> bytes:
         elif chunk.compression == '':
             data = bytes(chunk.data)
         else:
-            raise _BadChunk(f'unknown compression {chunk.compression!r}')
+            raise _BadChunk(f'is refused: unknown compression {chunk.compression!r}')
     except _BadChunk:
         raise
     except Exception as exc:  # zstd/lz4 errors on damaged data
-        raise _BadChunk(f'does not decompress ({type(exc).__name__}: {exc})') from None
+        raise _BadChunk(f'is corrupt: does not decompress ({type(exc).__name__}: {exc})'
+                        ) from None
     if len(data) != size:
-        raise _BadChunk(f'decompresses to {"more" if len(data) > size else len(data)} bytes, '
-                        f'not the {size} it declares')
+        raise _BadChunk(f'is corrupt: decompresses to {"more" if len(data) > size else len(data)}'
+                        f' bytes, not the {size} it declares')
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise _BadChunk('CRC mismatch')
+        raise _BadChunk('is corrupt: CRC mismatch')
     return data
 
 
@@ -240,7 +241,8 @@ def _chunk_records(chunk: Chunk, limits: Limits) -> list[Any]:
     try:
         recs = breakup_chunk(plain, validate_crc=False)
     except Exception as exc:
-        raise _BadChunk(f'malformed records ({type(exc).__name__}: {exc})') from None
+        raise _BadChunk(f'is corrupt: malformed records ({type(exc).__name__}: {exc})'
+                        ) from None
     for r in recs:
         _check_message(r, limits)
     return recs
@@ -248,7 +250,8 @@ def _chunk_records(chunk: Chunk, limits: Limits) -> list[Any]:
 
 def _check_message(rec: Any, limits: Limits) -> None:
     if isinstance(rec, Message) and len(rec.data) > limits.max_message_bytes:
-        raise _BadChunk(f'holds a message of {len(rec.data)} bytes on channel {rec.channel_id}, '
+        raise _BadChunk(f'is refused: holds a message of {len(rec.data)} bytes on channel '
+                        f'{rec.channel_id}, '
                         f'over the limit of {limits.max_message_bytes} (--max-message-mib)')
 
 
@@ -482,20 +485,21 @@ def _norm_topics(topics: Sequence[str] | str | None) -> set[str] | None:
 def _read_chunk_at(f: Any, offset: int, length: int, limits: Limits) -> Chunk:
     """The Chunk record at ``offset`` (from the chunk index); raises :class:`_BadChunk`."""
     if length > _record_limit(limits):
-        raise _BadChunk(f'record of {length} bytes over the limit')
+        raise _BadChunk(f'is refused: record of {length} bytes over the limit')
     f.seek(offset)
     raw = f.read(length)
     if len(raw) != length:
-        raise _BadChunk('runs past the end of the file')
+        raise _BadChunk('is corrupt: runs past the end of the file')
     if raw[0] != Opcode.CHUNK:
-        raise _BadChunk('the chunk index does not point at a chunk')
+        raise _BadChunk('is corrupt: the chunk index does not point at a chunk')
     body_len = int.from_bytes(raw[1:9], 'little')
     if body_len != length - 9:
-        raise _BadChunk(f'record length {body_len} disagrees with the chunk index ({length - 9})')
+        raise _BadChunk(f'is corrupt: record length {body_len} disagrees with the chunk index '
+                        f'({length - 9})')
     try:
         return Chunk.read(ReadDataStream(io.BytesIO(raw[9:])))
     except Exception as exc:
-        raise _BadChunk(f'unreadable ({type(exc).__name__}: {exc})') from None
+        raise _BadChunk(f'is corrupt: unreadable ({type(exc).__name__}: {exc})') from None
 
 
 def _read_summary(p: Path, f: Any) -> Any:
@@ -683,12 +687,13 @@ class ProbePoses:
         return int(self.stamp_ns.shape[0])
 
 
-def _collect(path: str | os.PathLike[str], topic: str, expected_type: str, recover: bool
+def _collect(path: str | os.PathLike[str], topic: str, expected_type: str, recover: bool,
+             limits: Limits = DEFAULT_LIMITS, skipped: list[str] | None = None
              ) -> tuple[list[bytes], IntArray, IntArray]:
     datas: list[bytes] = []
     logs: list[int] = []
     pubs: list[int] = []
-    for m in iter_messages(path, topic, recover=recover):
+    for m in iter_messages(path, topic, recover=recover, limits=limits, skipped=skipped):
         if m.type != expected_type:
             raise BagReadError(f'{path}: topic {m.topic} has type {m.type}, '
                                f'expected {expected_type}')
@@ -707,13 +712,16 @@ def _decode(path: Any, topic: str, datas: list[bytes], parse: Any, widths: dict[
 
 
 def read_joint_states(path: str | os.PathLike[str], topic: str = '/joint_states', *,
-                      names: Sequence[str] = LEG_NAMES, recover: bool = False) -> JointStates:
+                      names: Sequence[str] = LEG_NAMES, recover: bool = False,
+                      limits: Limits = DEFAULT_LIMITS, skipped: list[str] | None = None
+                      ) -> JointStates:
     """Leg readings and stamps of a recorded ``sensor_msgs/JointState`` topic.
 
     Columns follow ``names`` (joints are matched by name, whatever order the publisher
     used); a missing joint gives NaN.
     """
-    datas, logs, pubs = _collect(path, topic, 'sensor_msgs/msg/JointState', recover)
+    datas, logs, pubs = _collect(path, topic, 'sensor_msgs/msg/JointState', recover, limits,
+                                 skipped)
     want = tuple(names)
 
     def select(lay: _cdr.Layout, key: str) -> list[int | None]:
@@ -725,18 +733,21 @@ def read_joint_states(path: str | os.PathLike[str], topic: str = '/joint_states'
 
 
 def read_probe_points(path: str | os.PathLike[str], topic: str = '/probe/point', *,
-                      recover: bool = False) -> ProbePoints:
+                      recover: bool = False, limits: Limits = DEFAULT_LIMITS,
+                      skipped: list[str] | None = None) -> ProbePoints:
     """Probe points of a recorded ``geometry_msgs/PointStamped`` topic."""
-    datas, logs, _ = _collect(path, topic, 'geometry_msgs/msg/PointStamped', recover)
+    datas, logs, _ = _collect(path, topic, 'geometry_msgs/msg/PointStamped', recover, limits,
+                              skipped)
     b = _decode(path, topic, datas, _cdr.parse_point_stamped, {'point': 3})
     return ProbePoints(b.stamp_ns, logs, b.values['point'], [b.frame_ids[t] for t in b.template])
 
 
 def read_probe_poses(path: str | os.PathLike[str], topic: str = '/probe/pose', *,
-                     recover: bool = False) -> ProbePoses:
+                     recover: bool = False, limits: Limits = DEFAULT_LIMITS,
+                     skipped: list[str] | None = None) -> ProbePoses:
     """Poses and covariances of a recorded ``PoseWithCovarianceStamped`` topic."""
     datas, logs, _ = _collect(path, topic, 'geometry_msgs/msg/PoseWithCovarianceStamped',
-                              recover)
+                              recover, limits, skipped)
     b = _decode(path, topic, datas, _cdr.parse_pose_with_covariance_stamped,
                 {'position': 3, 'orientation': 4, 'covariance': 36})
     n = len(datas)

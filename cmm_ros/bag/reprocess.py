@@ -214,9 +214,11 @@ class ReprocessReport:
     difference: Difference | None
     explanation: dict[str, Any] | None
     covariance_max_rel: float | None
+    skipped: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {'bag': str(self.path), 'config': self.config_source,
+                'skipped_chunks': list(self.skipped),
                 'n_samples': int(self.result.stamp_ns.size),
                 'n_valid': int(self.result.valid.sum()),
                 'difference': self.difference.to_dict() if self.difference else None,
@@ -227,17 +229,38 @@ class ReprocessReport:
 def reprocess_bag(path: str | os.PathLike[str], config: CmmConfig | None = None, *,
                   joint_topic: str = '/joint_states', point_topic: str = '/probe/point',
                   pose_topic: str = '/probe/pose', recover: bool = False,
-                  config_source: str | None = None) -> ReprocessReport:
+                  config_source: str | None = None, limits: Any = None) -> ReprocessReport:
     """Recompute a bag's probe outputs and compare them with the recorded ones.
 
     Parameters
     ----------
     config : CmmConfig, optional
         Default: the configuration embedded in the bag.
-    """
-    from .reader import bag_info, read_joint_states, read_probe_points, read_probe_poses
+    recover : bool
+        Read a truncated bag and skip bad chunks (listed in ``ReprocessReport.skipped``).
+    limits : cmm_ros.bag.reader.Limits, optional
+        Chunk and message size caps.
 
-    info = bag_info(path, recover=recover)
+    Raises
+    ------
+    cmm_ros.bag.trust.UntrustedBag
+        A topic read whose encoding or schema is not the installed definition.
+    """
+    from .reader import (
+        DEFAULT_LIMITS,
+        bag_info,
+        read_joint_states,
+        read_probe_points,
+        read_probe_poses,
+    )
+    from .trust import check_topic
+
+    limits = DEFAULT_LIMITS if limits is None else limits
+    skipped: list[str] = []
+    info = bag_info(path, recover=recover, limits=limits)
+    for t in (joint_topic, point_topic, pose_topic):
+        if t in info.topics:
+            check_topic(info.topics[t])
     rec_cfg: CmmConfig | None
     try:
         rec_cfg = recorded_config(info.session_config)
@@ -250,18 +273,20 @@ def reprocess_bag(path: str | os.PathLike[str], config: CmmConfig | None = None,
     source = config_source or ('recorded (embedded in the bag)' if config is None else 'given')
     if joint_topic not in info.topics:
         raise ValueError(f'{path} has no {joint_topic} topic (topics: {sorted(info.topics)})')
-    js = read_joint_states(path, joint_topic, recover=recover)
+    js = read_joint_states(path, joint_topic, recover=recover, limits=limits, skipped=skipped)
     result = recompute(js.stamp_ns, js.position, cfg)
     diff = expl = None
     cov_rel = None
     if point_topic in info.topics:
-        pts = read_probe_points(path, point_topic, recover=recover)
+        pts = read_probe_points(path, point_topic, recover=recover, limits=limits,
+                                skipped=skipped)
         diff = compare_points(result, pts.stamp_ns, pts.point)
         if rec_cfg is not None and diff.n_matched:
             recorded_pts = result.point[diff.index_recomputed] - diff.delta
             expl = explain(recorded_pts, rec_cfg, cfg, diff.delta)
     if pose_topic in info.topics:
-        poses = read_probe_poses(path, pose_topic, recover=recover)
+        poses = read_probe_poses(path, pose_topic, recover=recover, limits=limits,
+                                 skipped=skipped)
         common, ia, ib = np.intersect1d(result.stamp_ns[result.valid], poses.stamp_ns,
                                         return_indices=True)
         if common.size:
@@ -270,7 +295,8 @@ def reprocess_bag(path: str | os.PathLike[str], config: CmmConfig | None = None,
             scale = np.abs(theirs).max(axis=(1, 2))
             cov_rel = float((np.abs(mine - theirs).max(axis=(1, 2))
                              / np.where(scale > 0, scale, 1.0)).max())
-    return ReprocessReport(Path(path), cfg, source, result, diff, expl, cov_rel)
+    return ReprocessReport(Path(path), cfg, source, result, diff, expl, cov_rel,
+                           list(dict.fromkeys(skipped)))
 
 
 def write_csv(path: str | os.PathLike[str], result: Reprocessed, *, overwrite: bool = False

@@ -8,7 +8,7 @@ from typing import Any
 
 import yaml
 
-from ..bag.reader import BagReadError, bag_info
+from ..bag.reader import DEFAULT_LIMITS, BagReadError, Limits, bag_info
 from ..core.geometry import PRESETS
 from ._common import CliError, emit, table
 
@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument('--recover', action='store_true',
                    help='read the complete chunks of a truncated file (killed recorder)')
     q.add_argument('--json', action='store_true', help='machine-readable output, SI units')
+    q.add_argument('--no-verify', action='store_true',
+                   help='trust the summary: do not read every chunk to check its CRC')
+    _limit_args(q)
     q.set_defaults(func=_info)
 
     r = sub.add_parser('reprocess', help='recompute probe points/covariances from recorded legs')
@@ -32,14 +35,33 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='reprocess with a named parameter set instead (with --config: its base)')
     r.add_argument('--out', type=Path, metavar='FILE.mcap|FILE.csv',
                    help='write the recomputed outputs (never overwrites)')
-    r.add_argument('--recover', action='store_true', help='accept a truncated bag')
+    r.add_argument('--recover', action='store_true',
+                   help='accept a truncated bag; skip bad chunks (reported)')
     r.add_argument('--json', action='store_true', help='machine-readable output, SI units')
+    _limit_args(r)
     r.set_defaults(func=_reprocess)
+
+
+def _limit_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--max-chunk-mib', type=float, default=None, metavar='MIB',
+                   help='largest uncompressed chunk read (default '
+                        f'{DEFAULT_LIMITS.max_chunk_bytes >> 20} MiB)')
+    p.add_argument('--max-message-mib', type=float, default=None, metavar='MIB',
+                   help=f'largest message read (default {DEFAULT_LIMITS.max_message_bytes >> 20}'
+                        ' MiB)')
+
+
+def _limits(args: argparse.Namespace) -> Limits:
+    try:
+        return Limits.from_mib(args.max_chunk_mib, args.max_message_mib)
+    except ValueError as exc:
+        raise CliError(f'--max-chunk-mib/--max-message-mib: {exc}') from None
 
 
 def _info(args: argparse.Namespace) -> int:
     try:
-        info = bag_info(args.bag, recover=args.recover)
+        info = bag_info(args.bag, recover=args.recover, verify=not args.no_verify,
+                        limits=_limits(args))
     except BagReadError as exc:
         raise CliError(str(exc)) from None
     rows = [(t.name, t.type, t.count, f'{t.count / info.duration_s:.1f}'
@@ -49,7 +71,10 @@ def _info(args: argparse.Namespace) -> int:
              + (f' - {info.error}' if info.error else ''),
              f'profile:   {info.profile}   library: {info.library}',
              f'duration:  {info.duration_s:.3f} s   messages: {info.message_count}   '
-             f'chunks: {info.chunk_count}', '',
+             f'chunks: {info.chunk_count}',
+             'crc:       ' + ('every chunk read and verified' if info.crc_verified else
+                              'NOT verified (--no-verify: the summary was trusted)'),
+             *[f'skipped:   {s}' for s in info.skipped], '',
              table(['topic', 'type', 'count', 'rate_hz'], rows), '']
     if info.session_config is not None:
         lines += ['session configuration (cmm_ros.session):',
@@ -60,7 +85,8 @@ def _info(args: argparse.Namespace) -> int:
         'path': info.path, 'complete': info.complete, 'error': info.error,
         'profile': info.profile, 'library': info.library, 'duration_s': info.duration_s,
         'start_ns': info.start_ns, 'end_ns': info.end_ns, 'message_count': info.message_count,
-        'chunk_count': info.chunk_count,
+        'chunk_count': info.chunk_count, 'crc_verified': info.crc_verified,
+        'skipped_chunks': list(info.skipped),
         'topics': {t.name: {'type': t.type, 'count': t.count, 'type_hash': t.type_hash,
                             'offered_qos_profiles': t.offered_qos_profiles}
                    for t in info.topics.values()},
@@ -77,10 +103,10 @@ def _reprocess(args: argparse.Namespace) -> int:
            if args.config is not None or args.preset is not None else None)
     if args.out is not None and args.out.suffix not in ('.mcap', '.csv'):
         raise CliError(f'--out must end in .mcap or .csv, got {args.out}')
-    if args.out is not None and args.out.exists():
-        raise CliError(f'{args.out} exists; refusing to overwrite it')
+    if args.out is not None and (args.out.exists() or args.out.is_symlink()):
+        raise CliError(f'{args.out} exists (or is a symlink); refusing to overwrite it')
     try:
-        rep = reprocess_bag(args.bag, cfg, recover=args.recover,
+        rep = reprocess_bag(args.bag, cfg, recover=args.recover, limits=_limits(args),
                             config_source=(str(args.config) if args.config
                                            else f'preset {args.preset}' if args.preset else None))
     except BagReadError as exc:
@@ -119,6 +145,7 @@ def _reprocess(args: argparse.Namespace) -> int:
     if rep.covariance_max_rel is not None:
         lines.append(f'position covariance vs recorded /probe/pose: max relative difference '
                      f'{rep.covariance_max_rel:.3e}')
+    lines += [f'skipped: {s}' for s in rep.skipped]
     if args.out is not None:
         lines.append(f'wrote {args.out}')
     emit(args, '\n'.join(lines), data)

@@ -8,11 +8,28 @@ offered with the QoS its publishers offered when it was recorded
 (:func:`cmm_ros.bag.qos.replay_profile`). With ``clock=True`` the bag time is also
 published on ``/clock`` (rosgraph_msgs/Clock) at ``clock_rate_hz`` and before every
 message, so nodes with ``use_sim_time`` follow the bag.
+
+Safe by default:
+
+- **No commands.** The command topics (:data:`COMMAND_TOPICS`: ``target/request``,
+  ``target/accepted``, under any namespace) are not replayed unless
+  ``include_commands`` (``--include-commands``): a session bag played next to a live
+  stack must not move the machine. Remap them (``--ros-args -r``) to replay them
+  elsewhere.
+- **Trusted types only.** Every replayed topic passes
+  :func:`cmm_ros.bag.trust.check_topic` (installed interface, CDR, schema equal to the
+  installed definition) before its message class is imported.
+- **Subscribers first.** ``wait_for_subscribers=N`` holds playback until every replayed
+  topic has N matched subscriptions (bounded by ``wait_timeout``); the per-topic report
+  counts messages published with and without a matched subscriber.
+- **Bounded gaps.** A log-time gap longer than ``max_gap`` (bag seconds) is shortened
+  to ``max_gap``; the number of gaps and the longest are reported.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import threading
 import time
@@ -26,11 +43,29 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
 from ..bag.qos import replay_profile
-from ..bag.reader import BagReadError, bag_info, iter_messages
+from ..bag.reader import DEFAULT_LIMITS, BagReadError, Limits, bag_info, iter_messages
+from ..bag.trust import UntrustedBag, check_topic
 from . import prepare_process
-from .recorder_node import message_class
 
-__all__ = ['BagReplay', 'main']
+__all__ = ['BagReplay', 'COMMAND_TOPICS', 'is_command_topic', 'trusted_message_class', 'main']
+
+#: Topics that move the machine (relative names; matched under any namespace).
+COMMAND_TOPICS = ('target/request', 'target/accepted')
+
+
+def is_command_topic(topic: str) -> bool:
+    """Whether ``topic`` (absolute, any namespace) is one of :data:`COMMAND_TOPICS`."""
+    return any(topic == '/' + c or topic.endswith('/' + c) for c in COMMAND_TOPICS)
+
+
+def trusted_message_class(info: Any) -> Any:
+    """The message class of a recorded topic, after :func:`check_topic` accepted it."""
+    pkg, ns, name = check_topic(info).split('/')
+    try:
+        return getattr(importlib.import_module(f'{pkg}.{ns}'), name)
+    except (ImportError, AttributeError) as exc:
+        raise UntrustedBag(f'topic {info.name}: {pkg}/{ns}/{name} has no Python message '
+                           f'class here ({exc})') from None
 
 
 class BagReplay(Node):
@@ -56,21 +91,47 @@ class BagReplay(Node):
     remap : dict, optional
         Recorded topic -> topic to publish on.
     recover : bool
-        Accept a truncated or damaged bag and play what precedes the damage (in file
-        order); without it such a bag raises :class:`~cmm_ros.bag.reader.BagReadError`.
+        Accept a truncated or damaged bag: bad chunks are skipped (listed in
+        ``skipped``), a truncated file is played up to its damage (in file order);
+        without it such a bag raises :class:`~cmm_ros.bag.reader.BagReadError`.
+    include_commands : bool
+        Also replay the command topics (:data:`COMMAND_TOPICS`); default False.
+    wait_for_subscribers : int
+        Hold playback until every replayed topic has this many matched subscriptions.
+    wait_timeout : float, s
+        Bound of that wait; when it passes, playback does not start (``error`` says why).
+    max_gap : float, s
+        Longest log-time gap played as recorded (bag seconds); longer ones are shortened.
+    limits : Limits
+        Chunk and message size caps (:class:`~cmm_ros.bag.reader.Limits`).
 
     Attributes
     ----------
     error : str or None
         Why playback stopped early (e.g. a corrupt chunk), else None.
+    skipped_commands : list of str
+        Command topics of the bag that are not replayed.
+    matched, unmatched : dict
+        Per topic: messages published with at least one / no matched subscriber.
+    gaps : int
+        Log-time gaps shortened to ``max_gap``; ``longest_gap_s`` the longest, s.
     """
 
     def __init__(self, path: str | Path, topics: Sequence[str] | None = None, *,
                  rate: float = 1.0, start_offset: float = 0.0, loop: bool = False,
                  clock: bool = False, clock_rate_hz: float = 100.0, autostart: bool = True,
                  remap: dict[str, str] | None = None, node_name: str = 'bag_replay',
-                 recover: bool = False, **kwargs: Any):
+                 recover: bool = False, include_commands: bool = False,
+                 wait_for_subscribers: int = 0, wait_timeout: float = 10.0,
+                 max_gap: float = 2.0, limits: Limits = DEFAULT_LIMITS, **kwargs: Any):
         super().__init__(node_name, **kwargs)
+        if not (isinstance(wait_for_subscribers, int) and wait_for_subscribers >= 0):
+            raise ValueError(f'wait_for_subscribers must be an integer >= 0, '
+                             f'got {wait_for_subscribers!r}')
+        if not (wait_timeout > 0 and wait_timeout <= 3600):
+            raise ValueError(f'wait_timeout must be in (0, 3600] s, got {wait_timeout!r}')
+        if not (max_gap > 0 and max_gap <= 3600):
+            raise ValueError(f'max_gap must be in (0, 3600] s, got {max_gap!r}')
         if not (rate > 0 and rate < 1e6):
             raise ValueError(f'rate must be > 0, got {rate!r}')
         if not start_offset >= 0:
@@ -80,7 +141,9 @@ class BagReplay(Node):
         self.path = Path(path)
         self.recover = bool(recover)
         self.error: str | None = None
-        self.info = bag_info(self.path, recover=self.recover)
+        self.limits = limits
+        self.skipped: list[str] = []
+        self.info = bag_info(self.path, recover=self.recover, limits=limits)
         wanted = None if topics is None else {t if t.startswith('/') else '/' + t
                                               for t in topics}
         if wanted is not None:
@@ -88,15 +151,29 @@ class BagReplay(Node):
             if missing:
                 raise ValueError(f'{self.path} has no topic(s) {sorted(missing)}; it has '
                                  f'{sorted(self.info.topics)}')
-        self.topics = sorted(wanted if wanted is not None else self.info.topics)
+            asked = sorted(t for t in wanted if is_command_topic(t))
+            if asked and not include_commands:
+                raise ValueError(f'{", ".join(asked)}: command topic(s) move the machine; '
+                                 'add --include-commands to replay them (or remap them)')
+        candidates = sorted(wanted if wanted is not None else self.info.topics)
+        self.skipped_commands = [t for t in candidates
+                                 if is_command_topic(t) and not include_commands]
+        self.topics = [t for t in candidates if t not in self.skipped_commands]
         remap = remap or {}
         self._pubs: dict[str, Any] = {}
         self.qos: dict[str, QoSProfile] = {}
+        classes = {t: trusted_message_class(self.info.topics[t]) for t in self.topics}
         for t in self.topics:
             ti = self.info.topics[t]
             self.qos[t] = replay_profile(ti.offered_qos_profiles)
-            self._pubs[t] = self.create_publisher(message_class(ti.type), remap.get(t, t),
-                                                  self.qos[t])
+            self._pubs[t] = self.create_publisher(classes[t], remap.get(t, t), self.qos[t])
+        self.wait_for_subscribers = wait_for_subscribers
+        self.wait_timeout = float(wait_timeout)
+        self.max_gap_ns = int(round(max_gap * 1e9))
+        self.gaps = 0
+        self.longest_gap_s = 0.0
+        self.matched = dict.fromkeys(self.topics, 0)
+        self.unmatched = dict.fromkeys(self.topics, 0)
         self._clock_pub = None
         if clock:
             from rosgraph_msgs.msg import Clock
@@ -135,8 +212,29 @@ class BagReplay(Node):
             msg.clock.sec, msg.clock.nanosec = divmod(int(bag_ns), 1_000_000_000)
             self._clock_pub.publish(msg)
 
+    def _wait_subscribers(self) -> bool:
+        """Hold until every topic has ``wait_for_subscribers`` matches (bounded)."""
+        n = self.wait_for_subscribers
+        if n <= 0:
+            return True
+        deadline = time.monotonic() + self.wait_timeout
+        while True:
+            short = {t: p.get_subscription_count() for t, p in self._pubs.items()
+                     if p.get_subscription_count() < n}
+            if not short:
+                return True
+            if time.monotonic() > deadline:
+                self.error = (f'timed out after {self.wait_timeout:g} s waiting for {n} '
+                              'subscriber(s): ' + ', '.join(f'{t} has {c}'
+                                                           for t, c in short.items()))
+                return False
+            if self._stop.wait(0.02) or not self.context.ok():
+                return False
+
     def _run(self) -> None:
         try:
+            if not self._wait_subscribers():
+                return
             while not self._stop.is_set():
                 self._play_once()
                 if not self.loop or self._stop.is_set():
@@ -153,15 +251,27 @@ class BagReplay(Node):
         t0_wall: float | None = None
         next_clock = time.monotonic()
         self._last_clock = -1
+        shift_ns = 0          # bag time removed by shortened gaps so far
+        prev_ns: int | None = None
+        if not self.topics:
+            return
         for m in iter_messages(self.path, self.topics, start_ns=self.start_ns,
-                               recover=self.recover):
+                               recover=self.recover, limits=self.limits,
+                               skipped=self.skipped):
+            if prev_ns is not None and m.log_time_ns - prev_ns > self.max_gap_ns:
+                gap = m.log_time_ns - prev_ns
+                self.gaps += 1
+                self.longest_gap_s = max(self.longest_gap_s, gap * 1e-9)
+                shift_ns += gap - self.max_gap_ns
+            prev_ns = m.log_time_ns if prev_ns is None else max(prev_ns, m.log_time_ns)
+            play_ns = m.log_time_ns - shift_ns
             if t0_wall is None:  # after opening/decompressing: the first message is on time
-                t0_wall = time.monotonic() - (m.log_time_ns - self.start_ns) * 1e-9 / self.rate
-            due = t0_wall + (m.log_time_ns - self.start_ns) * 1e-9 / self.rate
+                t0_wall = time.monotonic() - (play_ns - self.start_ns) * 1e-9 / self.rate
+            due = t0_wall + (play_ns - self.start_ns) * 1e-9 / self.rate
             while True:
                 now = time.monotonic()
                 if self._clock_pub is not None and now >= next_clock:
-                    self._publish_clock(min(m.log_time_ns, self.start_ns
+                    self._publish_clock(min(m.log_time_ns, shift_ns + self.start_ns
                                             + int((now - t0_wall) * self.rate * 1e9)))
                     next_clock = now + self._clock_period
                 wait = due - now
@@ -172,8 +282,27 @@ class BagReplay(Node):
             if not self.context.ok():
                 return
             self._publish_clock(m.log_time_ns)
-            self._pubs[m.topic].publish(m.data)
+            pub = self._pubs[m.topic]
+            if pub.get_subscription_count() > 0:
+                self.matched[m.topic] += 1
+            else:
+                self.unmatched[m.topic] += 1
+            pub.publish(m.data)
             self.published[m.topic] += 1
+
+    def report(self) -> list[str]:
+        """One line per topic (published, with/without a matched subscriber) and notes."""
+        lines = [f'{t}: published {self.published[t]} ({self.matched[t]} with a matched '
+                 f'subscriber, {self.unmatched[t]} with none)' for t in self.topics]
+        if self.skipped_commands:
+            lines.append('not replayed (command topics; --include-commands to replay): '
+                         + ', '.join(self.skipped_commands))
+        if self.gaps:
+            lines.append(f'{self.gaps} log-time gap(s) longer than {self.max_gap_ns * 1e-9:g} s '
+                         f'shortened to it (longest {self.longest_gap_s:.3f} s)')
+        for s in self.skipped:
+            lines.append(f'skipped {s}')
+        return lines
 
     def destroy_node(self) -> None:
         self.stop()
@@ -181,14 +310,16 @@ class BagReplay(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """``bag_replay BAG [--topics ...] [--rate R] [--start S] [--loop] [--clock]``."""
+    """``bag_replay BAG [--topics ...] [--rate R] [--start S] [--loop] [--clock] ...``."""
     argv = list(sys.argv[1:] if args is None else args)
     ros_args: list[str] = []
     if '--ros-args' in argv:
         i = argv.index('--ros-args')
         argv, ros_args = argv[:i], argv[i:]
     p = argparse.ArgumentParser(prog='bag_replay',
-                                description='Republish a session bag with its timing and QoS.')
+                                description='Republish a session bag with its timing and QoS. '
+                                            'Command topics (target/request, target/accepted) '
+                                            'are not replayed unless --include-commands.')
     p.add_argument('bag', type=Path)
     p.add_argument('--topics', nargs='+', help='only these topics')
     p.add_argument('--rate', type=float, default=1.0, help='speed factor (default 1)')
@@ -197,32 +328,67 @@ def main(args: Sequence[str] | None = None) -> int:
     p.add_argument('--loop', action='store_true')
     p.add_argument('--clock', action='store_true', help='publish /clock (sim time)')
     p.add_argument('--recover', action='store_true',
-                   help='play the valid part of a truncated or damaged bag')
+                   help='skip bad chunks, play the valid part of a truncated or damaged bag')
+    p.add_argument('--include-commands', action='store_true',
+                   help='also replay target/request and target/accepted (moves a live '
+                        'machine: remap them unless that is what you want)')
+    p.add_argument('--wait-for-subscribers', type=int, default=0, metavar='N',
+                   help='start only when every replayed topic has N matched subscribers')
+    p.add_argument('--wait-timeout', type=float, default=10.0, metavar='S',
+                   help='give up waiting for subscribers after S seconds (default 10)')
+    p.add_argument('--max-gap', type=float, default=2.0, metavar='S',
+                   help='shorten log-time gaps longer than S bag seconds to S (default 2)')
+    p.add_argument('--max-chunk-mib', type=float, default=None, metavar='MIB',
+                   help=f'largest uncompressed chunk read (default '
+                        f'{DEFAULT_LIMITS.max_chunk_bytes >> 20})')
+    p.add_argument('--max-message-mib', type=float, default=None, metavar='MIB',
+                   help=f'largest message published (default '
+                        f'{DEFAULT_LIMITS.max_message_bytes >> 20})')
     opts = p.parse_args(argv)
     status = prepare_process('bag_replay', ros_args)
     if status is not None:
         return status
-    rclpy.init(args=['bag_replay', *ros_args])
+    try:
+        limits = Limits.from_mib(opts.max_chunk_mib, opts.max_message_mib)
+    except ValueError as exc:
+        print(f'bag_replay: error: {exc}', file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=['bag_replay', *ros_args])
+    except Exception as exc:  # RCLError: bad --ros-args
+        print(f'bag_replay: invalid ROS arguments: {exc}', file=sys.stderr)
+        return 2
     node = None
+    status = 0
     try:
         node = BagReplay(opts.bag, opts.topics, rate=opts.rate, start_offset=opts.start,
-                         loop=opts.loop, clock=opts.clock, recover=opts.recover)
+                         loop=opts.loop, clock=opts.clock, recover=opts.recover,
+                         include_commands=opts.include_commands,
+                         wait_for_subscribers=opts.wait_for_subscribers,
+                         wait_timeout=opts.wait_timeout, max_gap=opts.max_gap, limits=limits)
+        if node.skipped_commands:
+            print('bag_replay: not replaying command topics '
+                  f'{", ".join(node.skipped_commands)} (--include-commands to replay them)',
+                  file=sys.stderr)
         while rclpy.ok() and not node.finished.is_set():
             rclpy.spin_once(node, timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, OSError, BagReadError) as exc:
+    except (ValueError, OSError, BagReadError) as exc:  # UntrustedBag is a ValueError
         print(f'bag_replay: error: {exc}', file=sys.stderr)
-        return 2
+        status = 2
     finally:
         if node is not None:
-            print(f'bag_replay: published {node.published}', file=sys.stderr)
+            node.stop()
+            if status == 0:
+                for line in node.report():
+                    print(f'bag_replay: {line}', file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
-    if node is not None and node.error is not None:
+    if status == 0 and node is not None and node.error is not None:
         print(f'bag_replay: error: {node.error}', file=sys.stderr)
-        return 1
-    return 0
+        return 2 if node.error.startswith(('timed out', 'BagReadError')) else 1
+    return status
 
 
 if __name__ == '__main__':
