@@ -504,6 +504,7 @@ def _read_chunk_at(f: Any, offset: int, length: int, limits: Limits) -> Chunk:
 
 def _read_summary(p: Path, f: Any) -> Any:
     try:
+        f.seek(0)
         summary = make_reader(f, validate_crcs=True).get_summary()
     except Exception as exc:
         raise BagReadError(f'{p}: corrupt summary ({type(exc).__name__}: {exc}); '

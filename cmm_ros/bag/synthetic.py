@@ -41,7 +41,8 @@ def scan_points(n: int, *, z: float = 0.40, half_width: float = 0.02) -> np.ndar
 def write_synthetic_session(path: str | os.PathLike[str], config: CmmConfig | None = None, *,
                             n: int = 500, rate_hz: float = 1000.0, seed: int = 0,
                             noise_sigma: float = 0.0, start_ns: int = 1_700_000_000 * 10**9,
-                            overwrite: bool = False, latency_ns: int = 200_000) -> Path:
+                            overwrite: bool = False, latency_ns: int = 200_000,
+                            chunk_size: int = 256 * 1024) -> Path:
     """Write a bag of ``n`` samples at ``rate_hz``.
 
     Returns
@@ -60,7 +61,8 @@ def write_synthetic_session(path: str | os.PathLike[str], config: CmmConfig | No
     pp = _cdr.encode_point_stamped(stamps, computed)
     pose = _cdr.encode_pose_with_covariance_stamped(stamps, computed, cov)
     session: dict[str, Any] = make_session_config(cfg, seed=seed, synthetic=True)
-    with BagWriter(path, overwrite=overwrite, session_config=session) as w:
+    with BagWriter(path, overwrite=overwrite, session_config=session,
+                   chunk_size=chunk_size) as w:
         for topic, type_name in (('/joint_states', 'sensor_msgs/msg/JointState'),
                                  ('/probe/point', 'geometry_msgs/msg/PointStamped'),
                                  ('/probe/pose', 'geometry_msgs/msg/PoseWithCovarianceStamped')):

@@ -174,6 +174,8 @@ class BagReplay(Node):
         self.longest_gap_s = 0.0
         self.matched = dict.fromkeys(self.topics, 0)
         self.unmatched = dict.fromkeys(self.topics, 0)
+        self.bad_input = False      # error is about the bag or the graph, not a crash
+        self.log_errors = True      # log a playback error (main() prints it instead)
         self._clock_pub = None
         if clock:
             from rosgraph_msgs.msg import Clock
@@ -212,6 +214,10 @@ class BagReplay(Node):
             msg.clock.sec, msg.clock.nanosec = divmod(int(bag_ns), 1_000_000_000)
             self._clock_pub.publish(msg)
 
+    def _log_error(self) -> None:
+        if self.log_errors and self.context.ok():
+            self.get_logger().error(f'replay failed: {self.error}')
+
     def _wait_subscribers(self) -> bool:
         """Hold until every topic has ``wait_for_subscribers`` matches (bounded)."""
         n = self.wait_for_subscribers
@@ -227,6 +233,7 @@ class BagReplay(Node):
                 self.error = (f'timed out after {self.wait_timeout:g} s waiting for {n} '
                               'subscriber(s): ' + ', '.join(f'{t} has {c}'
                                                            for t, c in short.items()))
+                self.bad_input = True
                 return False
             if self._stop.wait(0.02) or not self.context.ok():
                 return False
@@ -240,10 +247,13 @@ class BagReplay(Node):
                 if not self.loop or self._stop.is_set():
                     break
                 self.loops_done += 1
+        except BagReadError as exc:  # a damaged or refused bag: the message says it all
+            self.error = str(exc)
+            self.bad_input = True
+            self._log_error()
         except Exception as exc:  # keep the error visible: the thread has no caller
             self.error = f'{type(exc).__name__}: {exc}'
-            if self.context.ok():
-                self.get_logger().error(f'replay failed: {self.error}')
+            self._log_error()
         finally:
             self.finished.set()
 
@@ -365,7 +375,10 @@ def main(args: Sequence[str] | None = None) -> int:
                          loop=opts.loop, clock=opts.clock, recover=opts.recover,
                          include_commands=opts.include_commands,
                          wait_for_subscribers=opts.wait_for_subscribers,
-                         wait_timeout=opts.wait_timeout, max_gap=opts.max_gap, limits=limits)
+                         wait_timeout=opts.wait_timeout, max_gap=opts.max_gap, limits=limits,
+                         autostart=False)
+        node.log_errors = False
+        node.play()
         if node.skipped_commands:
             print('bag_replay: not replaying command topics '
                   f'{", ".join(node.skipped_commands)} (--include-commands to replay them)',
@@ -380,14 +393,14 @@ def main(args: Sequence[str] | None = None) -> int:
     finally:
         if node is not None:
             node.stop()
-            if status == 0:
+            if status == 0 and node.error is None:
                 for line in node.report():
                     print(f'bag_replay: {line}', file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
     if status == 0 and node is not None and node.error is not None:
         print(f'bag_replay: error: {node.error}', file=sys.stderr)
-        return 2 if node.error.startswith(('timed out', 'BagReadError')) else 1
+        return 2 if node.bad_input else 1
     return status
 
 
