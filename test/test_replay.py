@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import REPO, wait_for
 
 rclpy = pytest.importorskip('rclpy')
 
@@ -161,3 +161,91 @@ def test_replayed_joint_states_into_fresh_kinematics_node_reproduce_points(ros_c
     np.testing.assert_allclose(mine.values['point'], rec.values['point'], rtol=0, atol=1e-12)
     for n in (kin, sink, replay):
         n.destroy_node()
+
+
+# ---------------------------------------------------------------- safe by default
+
+def test_command_topics_are_not_replayed_unless_asked(ros_context) -> None:
+    from cmm_ros.nodes.replay_node import COMMAND_TOPICS, is_command_topic
+    sample = REPO / 'bags' / 'sample.mcap'
+    assert COMMAND_TOPICS == ('target/request', 'target/accepted')
+    assert is_command_topic('/cmm/target/accepted') and not is_command_topic('/target/rejected')
+    replay = BagReplay(sample, autostart=False, context=ros_context)
+    try:
+        assert replay.skipped_commands == ['/target/accepted', '/target/request']
+        assert not set(replay._pubs) & set(replay.skipped_commands)
+        assert '/joint_states' in replay._pubs
+        assert replay.count_publishers('/target/accepted') == 0
+    finally:
+        replay.destroy_node()
+    with pytest.raises(ValueError, match='command topic.*--include-commands'):
+        BagReplay(sample, ['target/accepted'], autostart=False, context=ros_context)
+    replay = BagReplay(sample, include_commands=True, autostart=False, context=ros_context)
+    try:
+        assert replay.skipped_commands == [] and '/target/accepted' in replay._pubs
+    finally:
+        replay.destroy_node()
+
+
+@pytest.mark.multiprocess
+def test_replay_next_to_a_live_stack_sends_no_command_and_loses_nothing(ros_context) -> None:
+    """The executable next to a 'live machine' (a sink on every topic of the bag): with
+    --wait-for-subscribers 1 every replayed message reaches it, counted as matched, and
+    not one target arrives on the command topics."""
+    import subprocess
+
+    from _faults import exe, ros_env
+
+    from cmm_ros.bag.reader import bag_info
+    from cmm_ros.nodes.replay_node import trusted_message_class
+    sample = REPO / 'bags' / 'sample.mcap'
+    info = bag_info(sample)
+    sink = Node('live_machine', context=ros_context)
+    got = {t: 0 for t in info.topics}
+    qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+    for t, ti in info.topics.items():
+        sink.create_subscription(trusted_message_class(ti), t,
+                                 lambda m, t=t: got.__setitem__(t, got[t] + 1), qos)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(sink)
+    proc = subprocess.Popen([exe('bag_replay'), str(sample), '--rate', '20',
+                             '--wait-for-subscribers', '1', '--wait-timeout', '30'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ros_env())
+    try:
+        wait_for(lambda: proc.poll() is not None, 90.0,
+                 lambda: ex.spin_once(timeout_sec=0.01), 'bag_replay finished')
+        err = proc.stderr.read()
+        assert proc.returncode == 0, err
+        replayed = [t for t in info.topics if t not in ('/target/request', '/target/accepted')]
+        wait_for(lambda: all(got[t] >= info.topics[t].count for t in replayed), 10.0,
+                 lambda: ex.spin_once(timeout_sec=0.01), 'every replayed message delivered')
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        ex.shutdown()
+        sink.destroy_node()
+    print(err)
+    assert got['/target/request'] == 0 and got['/target/accepted'] == 0, got
+    assert 'not replaying command topics /target/accepted, /target/request' in err
+    for t in replayed:
+        n = info.topics[t].count
+        assert got[t] == n, (t, got[t], n)
+        assert f'{t}: published {n} ({n} with a matched subscriber, 0 with none)' in err, err
+
+
+def test_wait_for_subscribers_is_bounded(tmp_path) -> None:
+    import subprocess
+
+    from _faults import exe, ros_env
+    res = subprocess.run([exe('bag_replay'), str(REPO / 'bags' / 'sample.mcap'),
+                          '--topics', 'joint_states', '--wait-for-subscribers', '1',
+                          '--wait-timeout', '1', '--ros-args', '-r',
+                          f'/joint_states:=/nobody_{tmp_path.name}'],
+                         capture_output=True, text=True, timeout=60, env=ros_env())
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'Traceback' not in res.stderr, res.stderr
+    assert lines[0].startswith('bag_replay: error: timed out after 1 s waiting for 1 '
+                               'subscriber(s): /joint_states has 0'), lines
