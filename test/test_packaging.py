@@ -32,6 +32,8 @@ def test_layout(install: Path) -> None:
         assert path.is_file() and os.access(path, os.X_OK), path
     assert (install / 'share' / 'cmm_ros' / 'config' / 'cmm.yaml').is_file()
     assert (install / 'share' / 'cmm_ros' / 'launch' / 'cmm.launch.py').is_file()
+    # the loopback-only Fast DDS profile every executable loads (docs/security.md)
+    assert (install / 'share' / 'cmm_ros' / 'config' / 'fastdds' / 'loopback.xml').is_file()
     assert (install / 'share' / 'cmm_ros' / 'package.xml').is_file()
     assert (install / 'share' / 'ament_index' / 'resource_index' / 'packages'
             / 'cmm_ros').is_file()
@@ -50,3 +52,12 @@ def test_installed_executable_runs_from_the_install(install: Path) -> None:
                           capture_output=True, text=True, timeout=30, env=env, cwd=install)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().startswith(str(site)), proc.stdout
+    # and it finds the installed loopback profile (share/cmm_ros/config/fastdds)
+    proc = subprocess.run([sys.executable, '-c', 'from cmm_ros.nodes._network import '
+                           'loopback_profile; print(loopback_profile())'],
+                          capture_output=True, text=True, timeout=30,
+                          env={k: v for k, v in env.items() if k != 'AMENT_PREFIX_PATH'},
+                          cwd=install)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str(install / 'share' / 'cmm_ros' / 'config' / 'fastdds'
+                                      / 'loopback.xml'), proc.stdout
