@@ -21,8 +21,9 @@
         <interfaceWhiteList>
           <address>127.0.0.1</address>
         </interfaceWhiteList>
-        <!-- unicast discovery probes participant ids 0..N-1 of each initial peer -->
-        <maxInitialPeersRange>64</maxInitialPeersRange>
+        <!-- unicast discovery probes participant ids 0..N-1 of each initial peer: up to 32
+             participants per domain on this host, as rmw_fastrtps's LOCALHOST mode -->
+        <maxInitialPeersRange>32</maxInitialPeersRange>
       </transport_descriptor>
       <transport_descriptor>
         <transport_id>cmm_ros_shm</transport_id>
