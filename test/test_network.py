@@ -13,7 +13,7 @@ import subprocess
 import xml.etree.ElementTree as ET
 
 import pytest
-from _faults import exe, node_proc
+from _faults import Proc, exe, node_proc
 from conftest import REPO, wait_for
 
 from cmm_ros.nodes._network import ENV, NetworkConfigError, apply_network_profile, loopback_profile
@@ -68,25 +68,41 @@ def _udp(pid: int) -> list[str]:
     return [ln.split()[3] for ln in out.splitlines() if f'pid={pid},' in ln]
 
 
+def _start(what: str, tmp_path, env: dict[str, str]) -> Proc:
+    log = tmp_path / f'{what.replace(" ", "_")}.log'
+    if what == 'workspace_guard_node':
+        return node_proc(what, tmp_path, env=env, tag=f'guard_{env.get(ENV, "default")}')
+    if what == 'session_recorder':
+        return Proc([exe(what), str(tmp_path / 'r.mcap')], log, env)
+    if what == 'bag_replay':
+        return Proc([exe(what), str(REPO / 'bags' / 'sample.mcap'), '--loop'], log, env)
+    return Proc([exe('cmm'), 'session', '--no-record', '--no-plot'], log, env)
+
+
 @pytest.mark.ros
 @pytest.mark.multiprocess
 @pytest.mark.skipif(shutil.which('ss') is None, reason='ss (iproute2) is not installed')
-@pytest.mark.parametrize('network', ['loopback', 'multi-host'])
-def test_executable_sockets(tmp_path, network) -> None:
-    """Started as the README says, a node's UDP sockets are all on 127.0.0.1; in multi-host
-    mode (the control) rmw_fastrtps binds 0.0.0.0, so the check can fail."""
+@pytest.mark.parametrize('what,network', [
+    ('workspace_guard_node', 'loopback'), ('workspace_guard_node', 'multi-host'),
+    ('session_recorder', 'loopback'), ('bag_replay', 'loopback'), ('cmm session', 'loopback')])
+def test_executable_sockets(tmp_path, what, network) -> None:
+    """Started as the README says, every way of starting the stack has its UDP sockets on
+    127.0.0.1 only; in multi-host mode (the control) rmw_fastrtps binds 0.0.0.0, so the
+    check can fail."""
     env = _clean_env()
     if network == 'multi-host':
         env[ENV] = 'multi-host'
-    p = node_proc('workspace_guard_node', tmp_path, env=env, tag=f'guard_{network}')
+    p = _start(what, tmp_path, env)
     try:
         # participant up: discovery (2 ports), user unicast and send sockets
-        wait_for(lambda: len(_udp(p.pid)) >= 3, 30.0, None, 'the node\'s UDP sockets')
+        wait_for(lambda: len(_udp(p.pid)) >= 3 or not p.alive(), 60.0, None,
+                 f'the UDP sockets of {what}')
         socks = _udp(p.pid)
         assert p.alive(), p.output()[-1500:]
     finally:
-        assert p.stop() == 0, p.output()[-1500:]
-    print(f'{network}: {socks}')
+        rc = p.stop()
+    assert rc in (0, 130), p.output()[-1500:]      # cmm: 130 on Ctrl-C
+    print(f'{what} {network}: {socks}')
     on_loopback = all(s.startswith('127.0.0.1:') for s in socks)
     assert on_loopback == (network == 'loopback'), socks
 
