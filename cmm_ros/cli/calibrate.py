@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..core._yaml import read_yaml
 from ..core.acceptance import (
     DEFAULT_MPE_A,
     DEFAULT_MPE_K,
@@ -360,7 +361,7 @@ def _nominal_for(args: argparse.Namespace, cfg: CmmConfig) -> tuple[Geometry, st
     if args.config is not None:
         cov = covariance_path(Path(args.config))
         if cov.is_file():
-            doc = yaml.safe_load(cov.read_text()) or {}
+            doc = read_yaml(cov, 'calibration covariance file') or {}
             params = (doc.get('cmm_calibration') or {}).get('nominal_parameters')
             if isinstance(params, dict):
                 from ..core.config import config_from_parameters
@@ -376,7 +377,7 @@ def _calibration_covariance(args: argparse.Namespace) -> np.ndarray | None:
     cov = covariance_path(Path(args.config))
     if not cov.is_file():
         return None
-    doc = (yaml.safe_load(cov.read_text()) or {}).get('cmm_calibration') or {}
+    doc = (read_yaml(cov, 'calibration covariance file') or {}).get('cmm_calibration') or {}
     mat = doc.get('covariance_canonical')
     return None if mat is None else np.asarray(mat, dtype=float)
 
