@@ -143,7 +143,9 @@ class BagReplay(Node):
         self.error: str | None = None
         self.limits = limits
         self.skipped: list[str] = []
-        self.info = bag_info(self.path, recover=self.recover, limits=limits)
+        # every chunk read once before anything is published: a corrupt or oversized
+        # chunk stops the replay here, not half-way through the stream
+        self.info = bag_info(self.path, recover=self.recover, verify=True, limits=limits)
         wanted = None if topics is None else {t if t.startswith('/') else '/' + t
                                               for t in topics}
         if wanted is not None:
