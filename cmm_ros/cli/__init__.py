@@ -47,9 +47,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        # every command that starts DDS participants (session, bench) does it on loopback
-        apply_network_profile()
-        if args.command in ('session', 'bench'):
+        if args.command in ('session', 'bench'):  # the commands that start DDS participants
+            apply_network_profile()               # loopback only unless CMM_ROS_NETWORK
             check_security()
         status = int(args.func(args) or 0)
         sys.stdout.flush()  # a full disk or closed pipe is reported here, not at exit
