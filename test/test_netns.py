@@ -17,6 +17,12 @@ created on this machine (and they are deleted in ``finally``).
 (``/dev/shm`` is common to both namespaces), so that the data really goes over the
 link; the veth byte counters are checked.
 
+Those processes run in multi-host mode (``CMM_ROS_NETWORK=multi-host``): by default the
+executables load the loopback-only Fast DDS profile (docs/security.md), and the remote
+injection tests below show it: a participant in the other namespace that names the
+stack's address as a static peer matches nothing by default, and everything in
+multi-host mode (or with rmw's LOCALHOST alone, the case measured in issue 13).
+
 Needs root and ``ip`` (iproute2); skips with the reason otherwise.
 """
 
