@@ -249,3 +249,22 @@ def test_wait_for_subscribers_is_bounded(tmp_path) -> None:
     assert len(lines) == 1 and 'Traceback' not in res.stderr, res.stderr
     assert lines[0].startswith('bag_replay: error: timed out after 1 s waiting for 1 '
                                'subscriber(s): /joint_states has 0'), lines
+
+
+def test_loop_with_nothing_to_play_ends(ros_context, tmp_path) -> None:
+    """A bag holding only a command topic, looped: nothing is replayed and the playback
+    thread ends (it used to be able to spin without end)."""
+    from cmm_ros.bag.writer import BagWriter
+    path = tmp_path / 'cmd.mcap'
+    with BagWriter(path) as w:
+        w.add_topic('/target/request', 'geometry_msgs/msg/PointStamped')
+        w.write('/target/request', _cdr.encode_point_stamped(
+            np.array([10**18]), np.array([[0.0, 0.0, 0.4]]))[0], 10**18, 10**18)
+    replay = BagReplay(path, loop=True, autostart=False, context=ros_context)
+    try:
+        assert replay.topics == [] and replay.skipped_commands == ['/target/request']
+        replay.play()
+        wait_for(replay.finished.is_set, 10.0, None, 'playback thread ended')
+        assert replay.error is None and replay.loops_done == 0
+    finally:
+        replay.destroy_node()

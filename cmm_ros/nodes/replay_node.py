@@ -176,6 +176,7 @@ class BagReplay(Node):
         self.longest_gap_s = 0.0
         self.matched = dict.fromkeys(self.topics, 0)
         self.unmatched = dict.fromkeys(self.topics, 0)
+        self._match_cache: dict[str, tuple[float, int]] = {}
         self.bad_input = False      # error is about the bag or the graph, not a crash
         self.log_errors = True      # log a playback error (main() prints it instead)
         self._clock_pub = None
@@ -216,6 +217,15 @@ class BagReplay(Node):
             msg.clock.sec, msg.clock.nanosec = divmod(int(bag_ns), 1_000_000_000)
             self._clock_pub.publish(msg)
 
+    def _subscribers(self, topic: str, pub: Any) -> int:
+        """Matched subscriptions of ``topic``, asked of rmw at most every 5 ms."""
+        now = time.monotonic()
+        last = self._match_cache.get(topic)
+        if last is None or now - last[0] > 0.005:
+            last = (now, pub.get_subscription_count())
+            self._match_cache[topic] = last
+        return last[1]
+
     def _log_error(self) -> None:
         if self.log_errors and self.context.ok():
             self.get_logger().error(f'replay failed: {self.error}')
@@ -245,8 +255,10 @@ class BagReplay(Node):
             if not self._wait_subscribers():
                 return
             while not self._stop.is_set():
-                self._play_once()
-                if not self.loop or self._stop.is_set():
+                played = self._play_once()
+                # nothing to play (all topics skipped, or none has a message): a loop
+                # would spin without end
+                if not self.loop or self._stop.is_set() or played == 0:
                     break
                 self.loops_done += 1
         except BagReadError as exc:  # a damaged or refused bag: the message says it all
@@ -259,14 +271,16 @@ class BagReplay(Node):
         finally:
             self.finished.set()
 
-    def _play_once(self) -> None:
+    def _play_once(self) -> int:
+        """Play the bag once; return the number of messages published."""
+        played = 0
         t0_wall: float | None = None
         next_clock = time.monotonic()
         self._last_clock = -1
         shift_ns = 0          # bag time removed by shortened gaps so far
         prev_ns: int | None = None
         if not self.topics:
-            return
+            return 0
         for m in iter_messages(self.path, self.topics, start_ns=self.start_ns,
                                recover=self.recover, limits=self.limits,
                                skipped=self.skipped):
@@ -290,17 +304,19 @@ class BagReplay(Node):
                 if wait <= 0:
                     break
                 if self._stop.wait(min(wait, self._clock_period)):
-                    return
+                    return played
             if not self.context.ok():
-                return
+                return played
             self._publish_clock(m.log_time_ns)
             pub = self._pubs[m.topic]
-            if pub.get_subscription_count() > 0:
+            if self._subscribers(m.topic, pub) > 0:
                 self.matched[m.topic] += 1
             else:
                 self.unmatched[m.topic] += 1
             pub.publish(m.data)
             self.published[m.topic] += 1
+            played += 1
+        return played
 
     def report(self) -> list[str]:
         """One line per topic (published, with/without a matched subscriber) and notes."""
