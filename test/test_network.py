@@ -85,17 +85,22 @@ def _start(what: str, tmp_path, env: dict[str, str]) -> Proc:
 @pytest.mark.parametrize('what,network', [
     ('workspace_guard_node', 'loopback'), ('workspace_guard_node', 'multi-host'),
     ('session_recorder', 'loopback'), ('bag_replay', 'loopback'), ('cmm session', 'loopback')])
-def test_executable_sockets(tmp_path, what, network) -> None:
+def test_executable_sockets(probe, tmp_path, what, network) -> None:
     """Started as the README says, every way of starting the stack has its UDP sockets on
     127.0.0.1 only; in multi-host mode (the control) rmw_fastrtps binds 0.0.0.0, so the
     check can fail."""
+    node, spin = probe
     env = _clean_env()
     if network == 'multi-host':
         env[ENV] = 'multi-host'
+    name = {'cmm session': 'session_driver'}.get(what, what)
     p = _start(what, tmp_path, env)
     try:
-        # participant up: discovery (2 ports), user unicast and send sockets
-        wait_for(lambda: len(_udp(p.pid)) >= 3 or not p.alive(), 60.0, None,
+        # the process's node discovered (so it is past start-up: a Ctrl-C during rclpy.init
+        # or node construction is another matter) and its sockets open
+        wait_for(lambda: name in node.get_node_names() or not p.alive(), 60.0, spin,
+                 f'{what} discovered')
+        wait_for(lambda: len(_udp(p.pid)) >= 3 or not p.alive(), 30.0, None,
                  f'the UDP sockets of {what}')
         socks = _udp(p.pid)
         assert p.alive(), p.output()[-1500:]
