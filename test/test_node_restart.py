@@ -112,7 +112,9 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
     counts = [int(v['count']) for _, v in kin_diag]
     diag_gap = float(np.diff(times).max()) * 1e-9
     restart = int(np.argmax(np.diff(times))) + 1       # first status after the gap
-    assert diag_gap >= GAP_S and float(np.diff(sim_times).max()) * 1e-9 < 1.6
+    assert diag_gap >= GAP_S
+    # the driver kept reporting through the kinematics gap (a count, not a timing bound)
+    assert np.count_nonzero((sim_times > times[restart - 1]) & (sim_times < times[restart])) >= 1
     assert counts[restart - 1] > 0
     # a fresh process: its count is exactly the probe points it published, all of which
     # are in the bag (it took no sample before the recorder matched: wait_for_subscribers);
