@@ -31,6 +31,7 @@ setup(
             'workspace_guard_node = cmm_ros.nodes.workspace_guard_node:main',
             'session_recorder = cmm_ros.nodes.recorder_node:main',
             'bag_replay = cmm_ros.nodes.replay_node:main',
+            'viz_node = cmm_ros.nodes.viz_node:main',
         ],
     },
 )

@@ -258,7 +258,7 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                 time_limit: float = 45.0, record: Path | None = None,
                 extra_nodes_factory: ExtraNodesFactory | None = None,
                 log: Callable[[str], None] = print,
-                executor: str = 'events') -> SessionResult:
+                executor: str = 'events', viz: bool = True) -> SessionResult:
     """Run ``plan`` on the in-process stack and return the measurements.
 
     Parameters
@@ -295,6 +295,8 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         ``SingleThreadedExecutor`` in a second thread of this process: Jazzy's
         EventsExecutor raises ``SystemError`` on subscription callbacks that take the
         message info, which the recorder needs for its receive timestamps.
+    viz : bool
+        Also run ``viz_node`` (``viz/machine``, ``viz/probe`` markers, recorded).
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
@@ -349,6 +351,9 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         guard_node = WorkspaceGuardNode(context=context, parameter_overrides=guard)
         driver = rclpy.create_node('session_driver', context=context)
         nodes = [interferometer, kinematics, guard_node, driver]
+        if viz:  # markers of the machine and the covariance ellipsoid (cmm_ros.nodes.viz_node)
+            from .nodes.viz_node import VizNode
+            nodes.append(VizNode(context=context, parameter_overrides=shared))
         if extra_nodes_factory is not None:
             metadata = {
                 'nominal': config.to_parameters(),

@@ -12,7 +12,7 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-NODES = ('interferometer_node', 'kinematics_node', 'workspace_guard_node')
+NODES = ('interferometer_node', 'kinematics_node', 'workspace_guard_node', 'viz_node')
 
 
 def generate_launch_description():

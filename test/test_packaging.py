@@ -11,7 +11,7 @@ import pytest
 from conftest import REPO
 
 EXECUTABLES = ('interferometer_node', 'kinematics_node', 'workspace_guard_node',
-               'session_recorder', 'bag_replay', 'cmm')
+               'session_recorder', 'bag_replay', 'viz_node', 'cmm')
 
 
 @pytest.fixture(scope='module')

@@ -162,7 +162,8 @@ class BagWriter:
 
     # ------------------------------------------------------------------ topics
     def add_topic(self, topic: str, type_name: str, offered_qos: Iterable[Any] | str = (),
-                  topic_type_hash: str | None = None) -> TopicStats:
+                  topic_type_hash: str | None = None, *,
+                  definition: str | None = None) -> TopicStats:
         """Register a topic (its schema once per type). Idempotent for the same type.
 
         Parameters
@@ -175,6 +176,9 @@ class BagWriter:
         topic_type_hash : str, optional
             RIHS01 hash (e.g. from the publisher's endpoint info); default from the
             installed type description.
+        definition : str, optional
+            The ``ros2msg`` schema text, for a type whose ``.msg`` files are not
+            installed (``tf2_msgs``, see ``cmm_ros.bag.tf``); default from the share dirs.
         """
         self._check_open()
         topic = topic if topic.startswith('/') else '/' + topic
@@ -188,7 +192,8 @@ class BagWriter:
         if type_name not in self._schemas:
             self._schemas[type_name] = self._writer.register_schema(
                 name=type_name, encoding='ros2msg',
-                data=message_definition(type_name).encode('utf-8'))
+                data=(definition if definition is not None
+                      else message_definition(type_name)).encode('utf-8'))
         qos_text = offered_qos if isinstance(offered_qos, str) else dump_qos_profiles(offered_qos)
         thash = topic_type_hash if topic_type_hash else type_hash(type_name)
         cid = self._writer.register_channel(

@@ -38,6 +38,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..bag.qos import profile_to_dict
 from ..bag.schemas import normalize_type
+from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter
 
 __all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics']
@@ -51,7 +52,12 @@ STACK_TOPIC_TYPES: dict[str, str] = {
     'target/accepted': 'geometry_msgs/msg/PointStamped',
     'target/rejected': 'diagnostic_msgs/msg/DiagnosticStatus',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+    'viz/machine': 'visualization_msgs/msg/MarkerArray',
+    'viz/probe': 'visualization_msgs/msg/MarkerArray',
 }
+#: Latched topics (TRANSIENT_LOCAL publishers): subscribed TRANSIENT_LOCAL so that what
+#: was published before the recorder started is recorded too.
+LATCHED_TOPICS: frozenset[str] = frozenset({'viz/machine'})
 DEFAULT_TOPICS: tuple[str, ...] = tuple(STACK_TOPIC_TYPES)
 
 
@@ -130,6 +136,8 @@ class SessionRecorder(Node):
         self.writer = BagWriter(path, overwrite=overwrite, session_config=session_config,
                                 flush_period=flush_period, compression=compression)
         self.path = self.writer.path
+        # the z-up base frame of the viewers (REP 103/105): /tf_static in every bag
+        write_static_transforms(self.writer, time.time_ns())
         self._subs: dict[str, Any] = {}
         self._types: dict[str, str] = {}
         self._pending: set[str] = set()
@@ -157,8 +165,10 @@ class SessionRecorder(Node):
             self._on_message(topic, data, info)
             self._drain(topic)
 
-        self._subs[topic] = self.create_subscription(cls, topic, callback,
-                                                     recorder_qos(self._depth), raw=True)
+        qos = recorder_qos(self._depth)
+        if any(topic == self.resolve_topic_name(t) for t in LATCHED_TOPICS):
+            qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
+        self._subs[topic] = self.create_subscription(cls, topic, callback, qos, raw=True)
 
     def _on_timer(self) -> None:
         if self._closed:
