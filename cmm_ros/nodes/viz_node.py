@@ -135,6 +135,7 @@ class VizNode(Node):
         self._latest: bytes | None = None
         self._drawn_pose: bytes | None = None
         self._machine_at: np.ndarray | None = None
+        self._probe_at: tuple[np.ndarray, int] | None = None
         self._machine_due = 0.0
         self._machine_period = 1.0 / float(v['machine_rate_hz'])
         n = int(v['target_history'])
@@ -274,19 +275,21 @@ class VizNode(Node):
 
     def _on_timer(self) -> None:
         data = self._latest
-        if data is None or (data is self._drawn_pose and not self._targets_changed):
+        if data is not None and (data is not self._drawn_pose or self._targets_changed):
+            self._drawn_pose = data
+            self._targets_changed = False
+            pose = deserialize_message(data, PoseWithCovarianceStamped)
+            self._pub_probe.publish(self.probe_markers(pose))
+            self.published_probe += 1
+            p = pose.pose.pose.position
+            self._probe_at = (np.array([p.x, p.y, p.z]), stamp_to_ns(pose.header.stamp))
+        if self._probe_at is None or self._clock_s() < self._machine_due:
             return
-        self._drawn_pose = data
-        self._targets_changed = False
-        pose = deserialize_message(data, PoseWithCovarianceStamped)
-        self._pub_probe.publish(self.probe_markers(pose))
-        self.published_probe += 1
-        p = pose.pose.pose.position
-        here = np.array([p.x, p.y, p.z])
-        if (np.isfinite(here).all() and self._clock_s() >= self._machine_due
-                and (self._machine_at is None or np.linalg.norm(here - self._machine_at)
-                     > float(self.params.values['machine_min_move']))):
-            self.publish_machine(here, stamp_to_ns(pose.header.stamp))
+        here, stamp_ns = self._probe_at
+        if np.isfinite(here).all() and (
+                self._machine_at is None or np.linalg.norm(here - self._machine_at)
+                > float(self.params.values['machine_min_move'])):
+            self.publish_machine(here, stamp_ns)
 
     def destroy_node(self) -> None:
         self.get_logger().info(f'shutdown: {self.published_probe} viz/probe and '
