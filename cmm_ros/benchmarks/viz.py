@@ -1,0 +1,152 @@
+"""``cmm bench --suite viz``: what the markers cost.
+
+- core: ``covariance_ellipsoid`` over a batch vs the same call per sample (N = 1 loop);
+- node: per ``probe/pose`` sample, the cost of ``viz_node``'s raw subscription, against
+  an in-run baseline subscriber that does nothing with the bytes (same executor, same
+  publisher); the difference is what the viz node adds per sample;
+- per tick: building and publishing one ``viz/probe`` and one ``viz/machine``
+  MarkerArray (median of ``--repeats`` x 50 calls);
+- the estimate at 1 kHz input and the default 30 Hz marker rate, as a fraction of a core.
+
+Nothing here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from ..core.config import CmmConfig
+from ..core.errormodel import output_covariance
+from ..core.viz import covariance_ellipsoid
+from . import median_time
+
+SUITE_NAME = 'viz'
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group('viz suite')
+    g.add_argument('--viz-samples', type=int, default=3000,
+                   help='probe/pose samples pushed through viz_node (default 3000)')
+
+
+def _core(repeats: int) -> dict[str, float]:
+    cfg = CmmConfig()
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-0.05, 0.05, (20000, 2)), rng.uniform(0.35, 0.45, 20000)])
+    cov = np.asarray(output_covariance(pts, cfg.geometry, cfg.parameter_covariance))
+    batch = median_time(lambda: covariance_ellipsoid(cov, 2e4), repeats) / len(cov)
+    sub = cov[:500]
+
+    def loop() -> None:
+        for c in sub:
+            covariance_ellipsoid(c, 2e4)
+    single = median_time(loop, repeats) / len(sub)
+    return {'ellipsoid_batch_us': batch * 1e6, 'ellipsoid_single_us': single * 1e6}
+
+
+def _node(samples: int, repeats: int) -> dict[str, float]:
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from ..nodes._executors import make_executor
+    from ..nodes._messages import ProbeEncoder, ns_to_stamp, pose_with_covariance
+    from ..nodes.viz_node import VizNode
+
+    cfg = CmmConfig()
+    p = np.array([0.01, 0.02, 0.4])
+    cov = np.asarray(output_covariance(p, cfg.geometry, cfg.parameter_covariance)).reshape(3, 3)
+    upper = (cov[0, 0], cov[0, 1], cov[0, 2], cov[1, 1], cov[1, 2], cov[2, 2])
+    enc = ProbeEncoder('cmm_frame')
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=[])
+    out: dict[str, float] = {}
+    try:
+        ex = make_executor('events', ctx)
+        src = rclpy.create_node('viz_bench_source', context=ctx)
+        qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST, depth=samples)
+        pub = src.create_publisher(PoseWithCovarianceStamped, 'probe/pose', qos)
+        ex.add_node(src)
+
+        def push(count_fn: Any) -> float:
+            deadline = time.monotonic() + 10.0
+            while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.01)
+            start_count = count_fn()
+            t0 = time.process_time()
+            for i in range(samples):
+                pub.publish(enc.pose(1_000_000_000 + i * 1_000_000, *p, upper))
+                ex.spin_once(timeout_sec=0)  # taken at once, as a live executor does
+            deadline = time.monotonic() + 20.0
+            while count_fn() - start_count < samples and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.01)
+            got = count_fn() - start_count
+            if got < 0.9 * samples:
+                raise RuntimeError(f'only {got} of {samples} samples arrived')
+            return (time.process_time() - t0) / samples
+
+        # baseline: a raw subscriber that only counts
+        base = rclpy.create_node('viz_bench_null', context=ctx)
+        seen = [0]
+
+        def null_cb(data: bytes) -> None:
+            seen[0] += 1
+        sub = base.create_subscription(PoseWithCovarianceStamped, 'probe/pose', null_cb,
+                                       QoSProfile(depth=10), raw=True)
+        ex.add_node(base)
+        t_null = push(lambda: seen[0])
+        base.destroy_subscription(sub)
+        ex.remove_node(base)
+        base.destroy_node()
+
+        viz = VizNode(context=ctx)
+        ex.add_node(viz)
+        t_viz = push(lambda: viz.poses_seen)
+        pose = pose_with_covariance(ns_to_stamp(10**9), 'cmm_frame', p, cov)
+
+        def tick() -> None:
+            for _ in range(50):
+                viz._pub_probe.publish(viz.probe_markers(pose))
+
+        def machine() -> None:
+            for _ in range(50):
+                viz._pub_machine.publish(viz.machine_markers(p))
+        t_tick = median_time(tick, repeats) / 50
+        t_machine = median_time(machine, repeats) / 50
+        ex.remove_node(viz)
+        viz.destroy_node()
+        ex.remove_node(src)
+        src.destroy_node()
+        ex.shutdown()
+        out = {'per_sample_null_us': t_null * 1e6, 'per_sample_viz_us': t_viz * 1e6,
+               'viz_probe_tick_us': t_tick * 1e6, 'viz_machine_us': t_machine * 1e6}
+        out['core_fraction_1khz_30hz'] = (
+            (t_viz - t_null) * 1000.0 + t_tick * 30.0 + t_machine * 2.0)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    return out
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    samples = int(getattr(args, 'viz_samples', 3000))
+    if samples < 100:
+        raise ValueError(f'--viz-samples must be >= 100, got {samples}')
+    res = _core(args.repeats)
+    print(f'covariance_ellipsoid: batch {res["ellipsoid_batch_us"]:.2f} us/sample, '
+          f'per-sample call {res["ellipsoid_single_us"]:.1f} us '
+          f'({res["ellipsoid_single_us"] / res["ellipsoid_batch_us"]:.0f}x)')
+    node = _node(samples, args.repeats)
+    res.update(node)
+    print(f'probe/pose intake (process CPU per sample, events executor): null subscriber '
+          f'{node["per_sample_null_us"]:.1f} us, viz_node {node["per_sample_viz_us"]:.1f} us')
+    print(f'one viz/probe MarkerArray (build + publish): {node["viz_probe_tick_us"]:.0f} us; '
+          f'one viz/machine: {node["viz_machine_us"]:.0f} us')
+    print(f'viz_node at 1 kHz probe/pose, 30 Hz viz/probe, 2 Hz viz/machine: '
+          f'~{node["core_fraction_1khz_30hz"] * 100:.1f} % of a core beyond the baseline '
+          'subscriber')
+    return res
