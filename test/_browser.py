@@ -141,7 +141,7 @@ def screenshot(url: str, out: Path, *, budget_ms: int = 25000, size: str = '1600
 
 
 def colour_pixels(png: Path, region: tuple[float, float, float, float] = (0, 0, 1, 1),
-                  tol: int = 40) -> dict[str, int]:
+                  tol: int = 50) -> dict[str, int]:
     """Pixels near each part's colour inside ``region`` (fractions x0, y0, x1, y1)."""
     import matplotlib.image as mpimg
     img = mpimg.imread(str(png))
@@ -150,7 +150,102 @@ def colour_pixels(png: Path, region: tuple[float, float, float, float] = (0, 0, 
     x0, y0, x1, y1 = region
     sub = rgb[int(y0 * h):int(y1 * h), int(x0 * w):int(x1 * w)]
     out = {}
+    peak = sub.max(axis=2, keepdims=True)
+    norm = sub / np.maximum(peak, 1)  # shading changes brightness, not the hue
     for name, colour in PARTS.items():
-        d = np.abs(sub - np.asarray(colour)).max(axis=2)
-        out[name] = int((d <= tol).sum())
+        c = np.asarray(colour, dtype=float)
+        d = np.abs(norm - c / c.max()).max(axis=2)
+        out[name] = int(((d <= tol / 255.0) & (peak[..., 0] >= 90)).sum())
     return out
+
+
+class Browser:
+    """Headless Chromium driven over ``--remote-debugging-pipe`` (CDP, fds 3/4; no websocket)."""
+
+    def __init__(self, size: tuple[int, int] = (1600, 1000)):
+        import json
+        self._json = json
+        exe = chromium()
+        if exe is None:
+            raise RuntimeError('chromium not found (Debian package chromium)')
+        import tempfile
+        self._profile = tempfile.mkdtemp(prefix='cmm-chromium-')
+        cmd_r, self._cmd_w = os.pipe()
+        self._out_r, out_w = os.pipe()
+
+        def child() -> None:
+            os.dup2(cmd_r, 3)
+            os.dup2(out_w, 4)
+        self.proc = subprocess.Popen(
+            [exe, '--headless=new', '--no-sandbox', '--disable-dev-shm-usage',
+             '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist',
+             '--no-first-run', '--no-default-browser-check', '--disable-extensions',
+             f'--user-data-dir={self._profile}', f'--window-size={size[0]},{size[1]}',
+             '--hide-scrollbars', '--remote-debugging-pipe', 'about:blank'],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            preexec_fn=child, pass_fds=tuple(sorted({3, 4, cmd_r, out_w})))
+        os.close(cmd_r)
+        os.close(out_w)
+        self._buf = b''
+        self._id = 0
+        self.session: str | None = None
+        targets = self.call('Target.getTargets')['targetInfos']
+        page = next(t for t in targets if t['type'] == 'page')
+        self.session = self.call('Target.attachToTarget', targetId=page['targetId'],
+                                 flatten=True)['sessionId']
+
+    def call(self, method: str, timeout: float = 60.0, **params: object) -> dict:
+        import select
+        import time
+        self._id += 1
+        msg: dict[str, object] = {'id': self._id, 'method': method, 'params': params}
+        if self.session is not None and not method.startswith('Target.'):
+            msg['sessionId'] = self.session
+        os.write(self._cmd_w, self._json.dumps(msg).encode() + b'\0')
+        deadline = time.monotonic() + timeout
+        while True:
+            while b'\0' in self._buf:
+                raw, self._buf = self._buf.split(b'\0', 1)
+                reply = self._json.loads(raw)
+                if reply.get('id') == self._id:
+                    if 'error' in reply:
+                        raise RuntimeError(f'{method}: {reply["error"]}')
+                    return dict(reply.get('result', {}))
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f'no answer to {method} within {timeout} s')
+            ready, _, _ = select.select([self._out_r], [], [], left)
+            if ready:
+                chunk = os.read(self._out_r, 1 << 20)
+                if not chunk:
+                    raise RuntimeError('chromium exited')
+                self._buf += chunk
+
+    def goto(self, url: str) -> None:
+        self.call('Page.enable')
+        self.call('Page.navigate', url=url)
+
+    def evaluate(self, expr: str) -> object:
+        res = self.call('Runtime.evaluate', expression=expr, returnByValue=True)
+        return res.get('result', {}).get('value')
+
+    def screenshot(self, path: Path) -> Path:
+        import base64
+        data = self.call('Page.captureScreenshot', format='png')['data']
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(base64.b64decode(data))
+        return path
+
+    def close(self) -> None:
+        try:
+            os.close(self._cmd_w)
+            os.close(self._out_r)
+        except OSError:
+            pass
+        try:
+            self.proc.terminate()
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+        shutil.rmtree(self._profile, ignore_errors=True)

@@ -138,7 +138,7 @@ def test_rihs01_reproduces_installed_hashes() -> None:
 
 def test_tf_schema_parses(tmp_path: Path) -> None:
     pytest.importorskip('rosbags')
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     from cmm_ros.bag.tf import encode_tf_message, static_transforms, tf_message_definition
     # the schema as a reader sees it: the first block names TFMessage's fields
@@ -161,15 +161,13 @@ rclpy = pytest.importorskip('rclpy')
 
 @pytest.mark.ros
 def test_viz_node_machine_latched_and_probe_ellipsoid(ros_context, probe) -> None:
-    from geometry_msgs.msg import PointStamped
+    from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from visualization_msgs.msg import Marker, MarkerArray
 
     from cmm_ros.core.config import CmmConfig
     from cmm_ros.core.errormodel import output_covariance
-    from geometry_msgs.msg import PoseWithCovarianceStamped
-
     from cmm_ros.nodes._messages import ns_to_stamp, pose_with_covariance
     from cmm_ros.nodes._qos import command_qos, data_qos
     from cmm_ros.nodes.viz_node import VizNode, machine_qos, probe_qos
@@ -298,7 +296,7 @@ def test_session_bag_has_markers_and_tf_static(tmp_path: Path) -> None:
             cov = poses[(ell.header.stamp.sec, ell.header.stamp.nanosec)]
             o = ell.pose.orientation
             back = ellipsoid_covariance([ell.scale.x, ell.scale.y, ell.scale.z],
-                                        [o.x, o.y, o.z, o.w], 20000.0)
+                                        [o.x, o.y, o.z, o.w], 30000.0)
             np.testing.assert_allclose(back, cov, atol=1e-6 * np.abs(cov).max())
             checked += 1
             refused_seen |= len(by_ns['targets_refused'].points) > 0

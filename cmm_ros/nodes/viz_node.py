@@ -81,7 +81,7 @@ def node_specs() -> list[ParamSpec]:
                   0.01, 100.0, read_only=True),
         ParamSpec('machine_min_move', 1e-4, 'platform motion that triggers a viz/machine '
                   'update', 'm', 0.0, 1.0),
-        ParamSpec('ellipsoid_scale', 20000.0, 'exaggeration of the covariance ellipsoid '
+        ParamSpec('ellipsoid_scale', 30000.0, 'exaggeration of the covariance ellipsoid '
                   '(drawn this many times its true size)', '', 1.0, 1e9),
         ParamSpec('target_history', 20, 'accepted and refused targets kept on viz/probe',
                   '', 1, 1000, read_only=True),
@@ -200,10 +200,6 @@ class VizNode(Node):
             m = _marker(ns, kind, fid, stamp_ns, ns, (width, 0.0, 0.0))
             m.points = _points(seg[ns])
             out.append(m)
-        plate = _marker('platform_plate', Marker.TRIANGLE_LIST, fid, stamp_ns, 'platform',
-                        (1.0, 1.0, 1.0))
-        plate.points = _points(seg['platform_joints'])
-        out.append(plate)
         for ns, d in (('frame_joints', 0.016), ('platform_joints', 0.012)):
             m = _marker(ns, Marker.SPHERE_LIST, fid, stamp_ns, ns, (d, d, d))
             m.points = _points(seg[ns])

@@ -1,0 +1,78 @@
+"""A real browser: headless Chromium and the Foxglove Studio web app (prebuilt bundle of
+``@foxglove/studio-base`` 1.48, MPL-2.0, npm) on loopback open a session bag with the
+shipped layout (config/foxglove/cmm_layout.json); the screenshot goes to out/, and the
+legs, platform and covariance ellipsoid must be drawn in the 3-D panel, which they are
+not for a bag without markers.
+
+Needs ``chromium`` (Debian) and ``npm ci`` in test/browser (``.ci/run`` installs both);
+skipped with the reason otherwise.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+from _browser import BUNDLE, Browser, chromium, colour_pixels, serve
+from conftest import REPO
+
+pytestmark = [pytest.mark.slow, pytest.mark.ros]
+if chromium() is None or not BUNDLE.is_file():
+    pytestmark.append(pytest.mark.skip(
+        reason='needs chromium (apt-get install chromium) and `npm ci` in test/browser'))
+
+LAYOUT = REPO / 'config' / 'foxglove' / 'cmm_layout.json'
+#: the 3-D panel's share of the window in the shipped layout (left 58 %, minus the sidebar)
+PANEL = (0.27, 0.04, 0.69, 0.9)
+
+
+def _bag(tmp: Path, viz: bool) -> Path:
+    from cmm_ros.core.config import CmmConfig
+    from cmm_ros.session import Target, run_session
+    bag = tmp / ('with_markers.mcap' if viz else 'no_markers.mcap')
+    plan = [Target('centre', (0.0, 0.0, 0.4), 0.3, 'accepted'),
+            Target('outside', (0.3, 0.0, 0.4), 0.3, 'outside_frame'),
+            Target('off axis', (0.02, 0.01, 0.38), 0.5, 'accepted')]
+    run_session(plan, CmmConfig(), rate_hz=200.0, record=bag, log=lambda s: None, viz=viz)
+    return bag
+
+
+def _render(bag: Path, png: Path, want_all: bool, wait: float = 60.0) -> dict[str, int]:
+    browser = Browser()
+    try:
+        with serve({'/layout.json': LAYOUT, '/bag.mcap': bag}) as url:
+            browser.goto(f'{url}/index.html?ds=remote-file&ds.url={url}/bag.mcap&layoutId=cmm')
+            deadline = time.monotonic() + wait
+            loaded_at = None
+            counts: dict[str, int] = {}
+            while time.monotonic() < deadline:
+                time.sleep(1.0)
+                title = str(browser.evaluate('document.title'))
+                assert 'boot failed' not in title, title
+                if loaded_at is None and browser.evaluate(
+                        'document.body.innerText.includes("/joint_states")'):
+                    loaded_at = time.monotonic()  # the bag is open (topic list shown)
+                browser.screenshot(png)
+                counts = colour_pixels(png, PANEL)
+                if want_all and all(v >= 200 for v in counts.values()):
+                    break
+                if not want_all and loaded_at is not None and time.monotonic() > loaded_at + 8:
+                    break
+            assert loaded_at is not None, f'the web app never opened {bag.name}'
+            return counts
+    finally:
+        browser.close()
+
+
+def test_layout_draws_machine_and_ellipsoid(tmp_path: Path) -> None:
+    out = REPO / 'out'
+    counts = _render(_bag(tmp_path, True), out / 'foxglove_layout.png', want_all=True)
+    assert all(v >= 200 for v in counts.values()), \
+        f'parts not drawn (pixels per colour {counts}); see out/foxglove_layout.png'
+
+
+def test_bag_without_markers_draws_nothing(tmp_path: Path) -> None:
+    out = REPO / 'out'
+    counts = _render(_bag(tmp_path, False), out / 'foxglove_no_markers.png', want_all=False)
+    assert all(v < 200 for v in counts.values()), counts
