@@ -44,6 +44,9 @@ TYPES = {
 }
 
 
+TF = '/tf_static'
+
+
 def _joint_state(i: int, t0_ns: int) -> JointState:
     m = JointState()
     ns = t0_ns + i * 1_000_000
@@ -58,7 +61,8 @@ def test_records_every_stack_topic_readable_by_rosbags_and_mcap(ros_context, tmp
     path = tmp_path / 'session.mcap'
     config = {'parameters': {'preset': 'design'}, 'simulator': {'seed': 7}}
     rec = SessionRecorder(path, session_config=config, context=ros_context)
-    assert set(rec.counts) == {rec.resolve_topic_name(t) for t in DEFAULT_TOPICS}
+    # /tf_static (cmm_base -> cmm_frame) is written by the recorder itself, once
+    assert set(rec.counts) == {rec.resolve_topic_name(t) for t in DEFAULT_TOPICS} | {TF}
     pub_node = Node('publisher', context=ros_context)
     pubs = {t: pub_node.create_publisher(cls, t, DATA_QOS) for t, cls in TYPES.items()}
     ex = SingleThreadedExecutor(context=ros_context)
@@ -74,8 +78,10 @@ def test_records_every_stack_topic_readable_by_rosbags_and_mcap(ros_context, tmp
             pubs[t].publish(msg)
     fq = {t: rec.resolve_topic_name(t) for t in TYPES}
     want = {fq[t]: n for t, n in sent.items()}
-    wait_for(lambda: rec.counts == want, 10.0, spin, 'all messages recorded')
-    assert rec.close() == want
+    want_all = {**want, TF: 1, **{rec.resolve_topic_name(t): 0 for t in DEFAULT_TOPICS
+                                  if t not in TYPES}}
+    wait_for(lambda: rec.counts == want_all, 10.0, spin, 'all messages recorded')
+    assert rec.close() == want_all
     ex.shutdown()
     rec.destroy_node()
     pub_node.destroy_node()
@@ -85,6 +91,7 @@ def test_records_every_stack_topic_readable_by_rosbags_and_mcap(ros_context, tmp
     with AnyReader([path]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
         counts = {c.topic: c.msgcount for c in reader.connections}
+        assert types.pop(TF) == 'tf2_msgs/msg/TFMessage' and counts.pop(TF) == 1
         js = [reader.deserialize(raw, c.msgtype) for c, _, raw in
               reader.messages([c for c in reader.connections if c.topic == '/joint_states'])]
     assert types == {fq[t]: f'{c.__module__.split(".")[0]}/msg/{c.__name__}'
@@ -98,6 +105,9 @@ def test_records_every_stack_topic_readable_by_rosbags_and_mcap(ros_context, tmp
         assert reader.get_header().profile == 'ros2'
         summary = reader.get_summary()
         for ch in summary.channels.values():
+            if ch.topic == TF:  # latched, as static_transform_publisher offers it
+                assert 'durability: transient_local' in ch.metadata['offered_qos_profiles']
+                continue
             schema = summary.schemas[ch.schema_id]
             assert ch.message_encoding == 'cdr'
             assert schema.encoding == 'ros2msg'
@@ -117,7 +127,7 @@ def test_records_every_stack_topic_readable_by_rosbags_and_mcap(ros_context, tmp
     info = bag_info(path)
     assert info.session_config == config
     assert info.rosbag2_metadata['version'] == 9
-    assert info.rosbag2_metadata['message_count'] == sum(want.values())
+    assert info.rosbag2_metadata['message_count'] == sum(want.values()) + 1  # + /tf_static
 
 
 def test_existing_file_is_not_overwritten(ros_context, tmp_path):
@@ -185,10 +195,13 @@ class _Publisher:
 def _stream_count(path: Path) -> tuple[int, int | None, str | None]:
     """Count messages with mcap's non-seeking StreamReader; stop at the damage."""
     n, last, err = 0, None, None
+    tf_channels = set()  # the recorder's own /tf_static message is not stream data
     with open(path, 'rb') as f:
         try:
             for rec in StreamReader(f).records:
-                if isinstance(rec, Message):
+                if getattr(rec, 'topic', None) == TF:
+                    tf_channels.add(rec.id)
+                if isinstance(rec, Message) and rec.channel_id not in tf_channels:
                     n += 1
                     last = rec.log_time
         except (McapError, EOFError, ValueError) as exc:
@@ -267,6 +280,7 @@ def test_1khz_30s_nothing_lost(ros_context, tmp_path):
     from rosbags.rosbag2 import Reader
     with Reader(path) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts.pop(TF) == 1
     print(f'1 kHz x {len(topics)} topics for {elapsed:.1f} s: sent {pub.sent}, '
           f'recorded {counts}')
     assert counts == {'/' + t: n for t, n in pub.sent.items()}
@@ -293,5 +307,5 @@ def test_signal_finishes_file_with_summary(ros_context, tmp_path, sig):
         pub.close()
     assert proc.returncode == 0, out.decode()
     info = bag_info(path)  # complete: footer, summary, rosbag2 record
-    assert info.complete and info.rosbag2_metadata['message_count'] == 500
+    assert info.complete and info.rosbag2_metadata['message_count'] == 500 + 1  # /tf_static
     assert info.topics['/joint_states'].count == pub.sent['joint_states'] == 500
