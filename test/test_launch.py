@@ -20,7 +20,7 @@ def _missing() -> str | None:
 
 def test_launch_file_exists_and_names_every_node() -> None:
     text = LAUNCH_FILE.read_text()
-    for node in ('interferometer_node', 'kinematics_node', 'workspace_guard_node'):
+    for node in ('interferometer_node', 'kinematics_node', 'workspace_guard_node', 'viz_node'):
         assert f"'{node}'" in text
     assert "'config', 'cmm.yaml'" in text
 
@@ -28,7 +28,7 @@ def test_launch_file_exists_and_names_every_node() -> None:
 @pytest.mark.skipif(_missing() is not None,
                     reason=f'{_missing()} is not importable: launch/launch_ros are not on PyPI, '
                            'this test runs on a ROS 2 Jazzy install')
-def test_launch_description_has_three_nodes(tmp_path) -> None:
+def test_launch_description_has_four_nodes(tmp_path) -> None:
     from launch_ros.actions import Node
 
     share = tmp_path / 'share' / 'cmm_ros' / 'config'
@@ -43,4 +43,4 @@ def test_launch_description_has_three_nodes(tmp_path) -> None:
     spec.loader.exec_module(module)
     ld = module.generate_launch_description()
     nodes = [a for a in ld.entities if isinstance(a, Node)]
-    assert len(nodes) == 3
+    assert len(nodes) == 4  # the stack's three nodes and viz_node
