@@ -3,12 +3,23 @@
 :func:`run_node` is the shared ``main`` of every executable: rclpy init, construct,
 spin, and clean shutdown; an invalid parameter prints one line naming it and exits
 with status 2 (no traceback).
+
+Shutdown on SIGINT/SIGTERM: rclpy's own signal handler shuts the context down at once,
+while the EventsExecutor may still be running a timer callback, whose publish then
+fails ("[FATAL] Exception in 'timers' callback: ... publisher's context is invalid",
+seen in 1 of 6 Ctrl-C stops of interferometer_node at 1 kHz). So ``run_node``
+initialises rclpy without its signal handlers and installs its own, which only sets a
+flag; the spin loop (``spin_once(timeout_sec=0.1)``) sees it between callbacks, and the
+executor, the node and then the context are shut down in that order. A second signal
+during the clean-up falls back to the default handlers.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -31,6 +42,7 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
     import rclpy
     from rclpy._rclpy_pybind11 import RCLError
     from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
 
     from ._executors import EXECUTORS, make_executor
@@ -46,12 +58,14 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
                              'see docs/performance.md)')
     try:
         opts = parser.parse_args(remove_ros_args(argv)[1:])
-        rclpy.init(args=argv)
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except RCLError as exc:  # unreadable or malformed --params-file, bad --ros-args
         print(f'{prog}: invalid ROS arguments or params file: {exc}', file=sys.stderr)
         return 2
     node = None
     executor = None
+    stop = threading.Event()
+    previous = _install_stop_handlers(stop)
     try:
         try:
             node = factory()
@@ -62,7 +76,7 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
         executor.add_node(node)
         # not executor.spin(): Jazzy's EventsExecutor.spin() busy-waits at 100 % CPU when
         # idle and does not return on shutdown; a bounded spin_once loop costs ~3 % idle
-        while rclpy.ok():
+        while rclpy.ok() and not stop.is_set():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -76,4 +90,26 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
             pass
         finally:
             rclpy.try_shutdown()
+            _restore_handlers(previous)
     return 0
+
+
+def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
+    """SIGINT/SIGTERM set ``stop`` (then restore the defaults, so a second one interrupts)."""
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is not threading.main_thread():
+        return previous
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    return previous
+
+
+def _restore_handlers(previous: dict[int, Any]) -> None:
+    for sig, old in previous.items():
+        signal.signal(sig, old if old is not None else signal.SIG_DFL)
