@@ -1,9 +1,19 @@
-"""launch/cmm.launch.py: runs where launch/launch_ros import (ROS installs), else skips."""
+"""launch/cmm.launch.py: runs where launch/launch_ros import (ROS installs), else skips.
+
+The skip check imports the modules (a present but broken launch_ros, e.g. one built for
+another Python, skips with its error instead of failing), and the launch test really
+launches the stack (a LaunchService in a subprocess) when the cmm_ros package is
+installed in the ament index (``colcon build`` and ``source install/setup.bash``).
+"""
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import os
+import signal
+import subprocess
+import sys
 
 import pytest
 from conftest import REPO
@@ -12,10 +22,29 @@ LAUNCH_FILE = REPO / 'launch' / 'cmm.launch.py'
 
 
 def _missing() -> str | None:
-    for mod in ('launch', 'launch_ros', 'ament_index_python'):
-        if importlib.util.find_spec(mod) is None:
-            return mod
+    """Why launch cannot run here (the module and its import error), or None."""
+    for mod in ('launch', 'launch_ros.actions', 'ament_index_python.packages'):
+        try:
+            module = importlib.import_module(mod)
+        except Exception as exc:  # noqa: BLE001 (ImportError, or a broken install's error)
+            return f'{mod} ({type(exc).__name__}: {exc})'
+        if mod == 'launch' and not hasattr(module, 'LaunchDescription'):
+            # the repo's own launch/ folder imports as a namespace package
+            return 'launch (only the launch/ folder of this repository, not ROS launch)'
     return None
+
+
+def _installed_share() -> str | None:
+    """The installed cmm_ros share directory with viz_node, or None."""
+    if _missing() is not None:
+        return None
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    try:
+        prefix = get_package_prefix('cmm_ros')
+    except (PackageNotFoundError, ValueError, KeyError):
+        return None
+    ok = os.path.isfile(os.path.join(prefix, 'lib', 'cmm_ros', 'viz_node'))
+    return os.path.join(prefix, 'share', 'cmm_ros') if ok else None
 
 
 def test_launch_file_exists_and_names_every_node() -> None:
@@ -44,3 +73,47 @@ def test_launch_description_has_four_nodes(tmp_path) -> None:
     ld = module.generate_launch_description()
     nodes = [a for a in ld.entities if isinstance(a, Node)]
     assert len(nodes) == 4  # the stack's three nodes and viz_node
+
+
+_LAUNCH = """
+import sys
+from launch import LaunchDescription, LaunchService
+from launch.actions import IncludeLaunchDescription
+from launch.launch_description_sources import PythonLaunchDescriptionSource
+ls = LaunchService(argv=sys.argv[1:])
+ls.include_launch_description(IncludeLaunchDescription(
+    PythonLaunchDescriptionSource(sys.argv[1])))
+sys.exit(ls.run())
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+@pytest.mark.skipif(_installed_share() is None,
+                    reason=f'launch not usable here ({_missing()}) or cmm_ros not installed in '
+                           'the ament index (colcon build; source install/setup.bash)'
+                    if _missing() else 'cmm_ros not installed in the ament index (colcon build '
+                    'and source install/setup.bash)')
+def test_launch_really_launches_the_stack(probe) -> None:
+    from conftest import wait_for
+    node, spin = probe
+    share = _installed_share()
+    proc = subprocess.Popen([sys.executable, '-c', _LAUNCH,
+                             os.path.join(share, 'launch', 'cmm.launch.py')],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ))
+    try:
+        topics = ('/joint_states', '/probe/pose', '/target/accepted', '/viz/machine',
+                  '/viz/probe')
+
+        def up() -> bool:
+            return all(node.count_publishers(t) >= 1 for t in topics)
+        wait_for(up, 60.0, spin, f'publishers of {topics}')
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 0, out
+    assert 'FATAL' not in out and 'Traceback' not in out, out
