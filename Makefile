@@ -43,6 +43,7 @@ bench: $(STAMP)
 
 colcon: $(STAMP)
 	$(BIN)/colcon build --base-paths . --build-base build --install-base install
+	@echo 'ROS tooling: ". ./env.sh" puts .venv and install/cmm_ros on AMENT_PREFIX_PATH'
 
 clean:
 	rm -rf build install log .pytest_cache .mypy_cache .ruff_cache

@@ -50,3 +50,20 @@ def test_installed_executable_runs_from_the_install(install: Path) -> None:
                           capture_output=True, text=True, timeout=30, env=env, cwd=install)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().startswith(str(site)), proc.stdout
+
+
+def test_env_script_puts_venv_and_install_on_the_ament_index(install: Path) -> None:
+    """After `make colcon`, `. ./env.sh` lets ament_index find the Jazzy wheels and cmm_ros."""
+    script = (
+        f'. {REPO / "env.sh"} && {sys.executable} -c "'
+        'from ament_index_python.packages import get_package_share_directory as g; '
+        "print(g('geometry_msgs')); print(g('visualization_msgs')); print(g('cmm_ros'))\"")
+    env = {k: v for k, v in os.environ.items() if k != 'AMENT_PREFIX_PATH'}
+    env['CMM_INSTALL'] = str(install.parent)
+    proc = subprocess.run(['bash', '-c', script], capture_output=True, text=True, env=env,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    geometry, viz, cmm = proc.stdout.split()
+    assert Path(geometry, 'msg', 'Point.msg').is_file()
+    assert Path(viz, 'msg', 'MarkerArray.msg').is_file()
+    assert Path(cmm) == install / 'share' / 'cmm_ros'
