@@ -32,6 +32,11 @@ def test_layout(install: Path) -> None:
         assert path.is_file() and os.access(path, os.X_OK), path
     assert (install / 'share' / 'cmm_ros' / 'config' / 'cmm.yaml').is_file()
     assert (install / 'share' / 'cmm_ros' / 'launch' / 'cmm.launch.py').is_file()
+    share = install / 'share' / 'cmm_ros' / 'config'
+    assert (share / 'artifacts' / 'ball_plate_5x5_20mm.yaml').is_file()
+    assert (share / 'artifacts' / 'validation_cube_3x3x3_35mm.yaml').is_file()
+    assert (share / 'plans' / 'ball_plate_5_placements.yaml').is_file()
+    assert (share / 'foxglove' / 'cmm_layout.json').is_file()
     assert (install / 'share' / 'cmm_ros' / 'package.xml').is_file()
     assert (install / 'share' / 'ament_index' / 'resource_index' / 'packages'
             / 'cmm_ros').is_file()
@@ -67,3 +72,20 @@ def test_env_script_puts_venv_and_install_on_the_ament_index(install: Path) -> N
     assert Path(geometry, 'msg', 'Point.msg').is_file()
     assert Path(viz, 'msg', 'MarkerArray.msg').is_file()
     assert Path(cmm) == install / 'share' / 'cmm_ros'
+
+
+def test_installed_cmm_finds_artifacts_in_the_share_directory(install: Path, tmp_path) -> None:
+    """`cmm calibration-plan` from the colcon install, far from the source tree."""
+    site = next((install / 'lib').glob('python3*/site-packages'))
+    env = {k: v for k, v in os.environ.items() if k != 'AMENT_PREFIX_PATH'}
+    env['PYTHONPATH'] = str(site)
+    out = tmp_path / 'plan.yaml'
+    proc = subprocess.run([str(install / 'lib' / 'cmm_ros' / 'cmm'), 'calibration-plan',
+                           '--out', str(out)], capture_output=True, text=True, timeout=120,
+                          env=env, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert out.is_file() and 'point' in out.read_text()
+    proc = subprocess.run([sys.executable, '-c', 'from cmm_ros._share import config_dir; '
+                           'print(config_dir())'], capture_output=True, text=True,
+                          timeout=30, env=env, cwd=tmp_path)
+    assert Path(proc.stdout.strip()) == install / 'share' / 'cmm_ros' / 'config'

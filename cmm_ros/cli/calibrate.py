@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from .._share import config_dir
 from ..core.acceptance import (
     DEFAULT_MPE_A,
     DEFAULT_MPE_K,
@@ -63,7 +64,7 @@ from ..core.simulator import PICOMETRE
 from ._common import CliError, add_config_arguments, add_output_arguments, config_from_args, emit
 from ._common import table as make_table
 
-REPO_CONFIG = Path(__file__).resolve().parents[2] / 'config'
+REPO_CONFIG = config_dir('artifacts')  # source tree, else the installed share (cmm_ros._share)
 DEFAULT_ARTIFACT = REPO_CONFIG / 'artifacts' / 'ball_plate_5x5_20mm.yaml'
 DEFAULT_VALIDATION = REPO_CONFIG / 'artifacts' / 'validation_cube_3x3x3_35mm.yaml'
 #: Placement of the validation artifact (rotated 20 deg about z, tilted 3 deg about x).
