@@ -22,7 +22,8 @@ pytestmark = pytest.mark.ros
     ('geometry.frame_angle', [0.0, 0.0, 0.0], 'collinear'),
     ('geometry.l_max', float('nan'), 'geometry.l_max'),
     ('tolerance.convention', 'gaussian', 'tolerance.convention'),
-    ('geometry.l_max', 1, 'geometry.l_max'),                      # int, not float: type
+    ('geometry.l_max', 'long', 'geometry.l_max'),                 # a string: type
+    ('geometry.l_max', 20, 'geometry.l_max'),                     # an int, out of range
     ('tolerance.leg', [1e-6, 1e-6], 'tolerance.leg'),
 ])
 def test_invalid_value_at_start_names_the_parameter(ros_context, name, value, match) -> None:
@@ -79,5 +80,25 @@ def test_live_change_refused_with_reason_and_valid_one_applied(ros_context) -> N
         assert ok.successful and node.guard.decide([0.0, 0.0, 0.6]).accepted
         ro = node.set_parameters([Parameter('preset', value='error-model')])[0]
         assert not ro.successful
+    finally:
+        node.destroy_node()
+
+
+def test_integers_accepted_for_double_parameters(ros_context) -> None:
+    """`-p geometry.l_max:=1`, `l_max: 1` in YAML, `ros2 param set ... 1`: ints are doubles."""
+    node = WorkspaceGuardNode(context=ros_context, parameter_overrides=[
+        Parameter('geometry.l_max', value=1), Parameter('geometry.leg_offset', value=[0, 0, 0])])
+    try:
+        assert node.get_parameter('geometry.l_max').value == 1.0
+        assert node.get_parameter('geometry.l_max').type_ == Parameter.Type.DOUBLE
+        assert node.params.config.geometry.l_max == 1.0
+        assert node.get_parameter('geometry.leg_offset').type_ == Parameter.Type.DOUBLE_ARRAY
+        ok = node.set_parameters([Parameter('geometry.l_max', value=2)])[0]
+        assert ok.successful, ok.reason
+        assert node.params.config.geometry.l_max == 2.0
+        bad = node.set_parameters([Parameter('geometry.l_max', value=50)])[0]
+        assert not bad.successful and 'geometry.l_max' in bad.reason
+        bad = node.set_parameters([Parameter('geometry.l_max', value='x')])[0]
+        assert not bad.successful
     finally:
         node.destroy_node()

@@ -9,6 +9,10 @@ cross-field consistency goes through :func:`cmm_ros.core.config.config_from_para
 
 - At start, an invalid value raises :class:`ParameterError` naming the parameter;
   :func:`cmm_ros.nodes.run_node` prints it and exits with status 2.
+- Integers are accepted for double parameters (``-p rate_hz:=1000``, ``l_max: 1`` in a
+  YAML file, ``ros2 param set ... 500``): rclpy's types are strict, so integer
+  overrides of a double (or double array) parameter are converted before it is declared,
+  and a pre-set callback converts live integer values.
 - At a live change, the on-set callback refuses an invalid set with a
   ``SetParametersResult`` whose ``reason`` names the parameter; a valid set is applied
   atomically and the node's ``on_change`` hook receives the new values.
@@ -185,8 +189,17 @@ class NodeParameters:
         PRESET_SPEC.check(self.values['preset'])
         base = preset(self.values['preset'])
         self.specs: dict[str, ParamSpec] = {PRESET_SPEC.name: PRESET_SPEC}
-        for spec in [*shared_specs(base), *specs]:
+        all_specs = [*shared_specs(base), *specs]
+        for spec in all_specs:
             self.specs[spec.name] = spec
+        overrides = getattr(node, '_parameter_overrides', None)
+        if isinstance(overrides, dict):  # rclpy keeps the overrides here until declared
+            for name, param in list(overrides.items()):
+                spec = self.specs.get(name)
+                if spec is not None:
+                    overrides[name] = _as_double(spec, param)
+        node.add_pre_set_parameters_callback(self._pre_set)
+        for spec in all_specs:
             self._declare(spec)
         self.config = self.validate(self.values)
         self._pending: tuple[dict[str, Any], CmmConfig] | None = None
@@ -221,6 +234,11 @@ class NodeParameters:
                 raise ParameterError(str(exc)) from None
         return config
 
+    def _pre_set(self, params: list[Parameter]) -> list[Parameter]:
+        """Live integers for double parameters become doubles."""
+        return [_as_double(self.specs[p.name], p) if p.name in self.specs else p
+                for p in params]
+
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         merged = dict(self.values)
         for p in params:
@@ -241,6 +259,17 @@ class NodeParameters:
         self._pending = None
         if self._on_change is not None:
             self._on_change(self)
+
+
+def _as_double(spec: ParamSpec, param: Parameter) -> Parameter:
+    """``param`` as DOUBLE (or DOUBLE_ARRAY) when ``spec`` is a double and it is an integer."""
+    d = spec.default
+    if isinstance(d, float) and param.type_ == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if (isinstance(d, list) and d and isinstance(d[0], float)
+            and param.type_ == Parameter.Type.INTEGER_ARRAY):
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in param.value])
+    return param
 
 
 def _plain(value: Any) -> Any:
