@@ -248,6 +248,7 @@ class NodeParameters:
             config = self.validate(merged)
         except ParameterError as exc:
             self._pending = None
+            self._node.get_logger().warn(f'parameter change refused: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
         self._pending = (merged, config)
         return SetParametersResult(successful=True)
@@ -255,6 +256,11 @@ class NodeParameters:
     def _post_set(self, params: list[Parameter]) -> None:
         if self._pending is None:
             return
+        changed = {p.name: _plain(p.value) for p in params if p.name in self.specs
+                   and self.values.get(p.name) != _plain(p.value)}
+        if changed:
+            self._node.get_logger().info('parameters changed: ' + ', '.join(
+                f'{k}={v!r}' for k, v in changed.items()))
         self.values, self.config = self._pending
         self._pending = None
         if self._on_change is not None:

@@ -114,6 +114,10 @@ class KinematicsNode(Node):
                                              qos)
         self._sub_block = self.create_subscription(PointCloud2, 'joint_states_block',
                                                    self._on_block, bqos)
+        g = self.geometry
+        self.get_logger().info(
+            f'ready: joint_states -> probe/point, probe/pose in {self.frame_id} '
+            f'(geometry {g.name}, legs [{g.l_min:g}, {g.l_max:g}] m)')
 
     def _configure(self, params: NodeParameters) -> None:
         cfg = params.config
@@ -182,6 +186,9 @@ class KinematicsNode(Node):
                 self._raise(status, msg)
         except SampleError as exc:
             self.diagnostics.refuse(exc.reason, exc.detail)
+            self.get_logger().warn(f'refused sample ({exc.reason}): {exc.detail} '
+                                   f'[{sum(self.diagnostics.rejected.values())} refused so far]',
+                                   throttle_duration_sec=1.0)
             return
         self._last_stamp = stamp_ns
         # serialized publish: the CDR bytes are packed directly (ProbeEncoder), which
@@ -249,6 +256,13 @@ class KinematicsNode(Node):
         return level, message, {'samples_accepted': d.count, 'geometry': self.geometry.name,
                                 'frame_id': self.frame_id, 'blocks': self.blocks,
                                 'block_samples': self.block_samples}
+
+
+    def destroy_node(self) -> None:
+        d = self.diagnostics
+        self.get_logger().info(f'shutdown: {d.count} samples solved, {self.blocks} blocks, '
+                               f'refused {dict(d.rejected) or "none"}')
+        super().destroy_node()
 
 
 def main(args: Sequence[str] | None = None) -> int:

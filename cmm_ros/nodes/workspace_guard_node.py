@@ -78,6 +78,9 @@ class WorkspaceGuardNode(Node):
                                             self._status)
         self._sub = self.create_subscription(PointStamped, 'target/request', self._on_request,
                                              command_qos())
+        lim = self.guard.limits
+        self.get_logger().info(f'ready: target/request -> target/accepted | target/rejected '
+                               f'(principal sigma <= {lim.sigma_max * 1e6:g} um)')
 
     def _configure(self, params: NodeParameters) -> None:
         self.guard = WorkspaceGuard(params.config, _limits(params.values))
@@ -92,6 +95,10 @@ class WorkspaceGuardNode(Node):
         numbers = ', '.join(f'{k}={v:.6g}' for k, v in decision.values.items()
                             if math.isfinite(v))
         self.diagnostics.refuse(reason, numbers)
+        p = msg.point
+        self.get_logger().warn(f'refused target ({p.x:.6g}, {p.y:.6g}, {p.z:.6g}) m in '
+                               f'{msg.header.frame_id!r}: {reason} ({numbers})',
+                               throttle_duration_sec=0.2)
         values: dict[str, Any] = {'frame_id': msg.header.frame_id,
                                   'stamp_ns': msg.header.stamp.sec * 1_000_000_000
                                   + msg.header.stamp.nanosec}
@@ -105,6 +112,13 @@ class WorkspaceGuardNode(Node):
                                'sigma_max': lim.sigma_max,
                                'max_cone_angle': lim.max_cone_angle,
                                'frame_margin': lim.frame_margin}
+
+
+    def destroy_node(self) -> None:
+        d = self.diagnostics
+        self.get_logger().info(f'shutdown: {d.count} targets accepted, refused '
+                               f'{dict(d.rejected) or "none"}')
+        super().destroy_node()
 
 
 def main(args: Sequence[str] | None = None) -> int:

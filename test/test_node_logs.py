@@ -1,0 +1,86 @@
+"""kinematics_node and the guard say what they do: ready, refusals (throttled),
+parameter changes, shutdown summary (read from /rosout, as `ros2 topic echo` would)."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import wait_for
+
+rclpy = pytest.importorskip('rclpy')
+
+from geometry_msgs.msg import PointStamped  # noqa: E402
+from rcl_interfaces.msg import Log  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from cmm_ros.nodes._messages import joint_state  # noqa: E402
+from cmm_ros.nodes._qos import command_qos, data_qos  # noqa: E402
+from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
+from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+
+def _texts(logs: list, name: str) -> list[str]:
+    return [m.msg for m in logs if m.name == name]
+
+
+def test_kinematics_and_guard_logs(ros_context) -> None:
+    probe = rclpy.create_node('log_probe', context=ros_context)
+    logs: list = []
+    probe.create_subscription(Log, '/rosout', logs.append, QoSProfile(
+        depth=1000, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    kin = KinematicsNode(context=ros_context)
+    guard = WorkspaceGuardNode(context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    for n in (probe, kin, guard):
+        ex.add_node(n)
+
+    def spin() -> None:
+        ex.spin_once(timeout_sec=0.02)
+    try:
+        wait_for(lambda: any('ready' in t for t in _texts(logs, 'kinematics_node'))
+                 and any('ready' in t for t in _texts(logs, 'workspace_guard_node')),
+                 10.0, spin, 'ready lines')
+        js = probe.create_publisher(JointState, 'joint_states', data_qos())
+        req = probe.create_publisher(PointStamped, 'target/request', command_qos())
+        wait_for(lambda: js.get_subscription_count() >= 1 and req.get_subscription_count() >= 1,
+                 10.0, spin, 'subscriptions')
+        for i in range(50):  # 50 refused samples: one throttled warning, not 50
+            js.publish(joint_state(10**9 + i, [0.1, 0.1, 0.1], [0.0, 0.0, 0.0]))
+        bad = PointStamped()
+        bad.header.frame_id = 'cmm_frame'
+        bad.point.x, bad.point.y, bad.point.z = 0.0, 0.0, 0.9
+        req.publish(bad)
+        wait_for(lambda: sum(kin.diagnostics.rejected.values()) == 50
+                 and any('refused target' in t for t in _texts(logs, 'workspace_guard_node')),
+                 10.0, spin, 'refusals')
+        refusals = [t for t in _texts(logs, 'kinematics_node') if 'refused sample' in t]
+        assert 1 <= len(refusals) <= 3 and 'out_of_range' in refusals[0]
+        assert 'unreachable' in next(t for t in _texts(logs, 'workspace_guard_node')
+                                     if 'refused target' in t)
+        assert kin.set_parameters([Parameter('range_margin', value=2e-6)])[0].successful
+        assert not kin.set_parameters([Parameter('geometry.l_min', value=0.9)])[0].successful
+        wait_for(lambda: any('parameters changed: range_margin=2e-06' in t
+                             for t in _texts(logs, 'kinematics_node'))
+                 and any('parameter change refused: geometry.l_min' in t
+                         for t in _texts(logs, 'kinematics_node')), 10.0, spin, 'param logs')
+        ex.remove_node(kin)
+        kin.destroy_node()
+        ex.remove_node(guard)
+        guard.destroy_node()
+        wait_for(lambda: any(t.startswith('shutdown: 0 samples solved') and 'out_of_range' in t
+                             for t in _texts(logs, 'kinematics_node'))
+                 and any(t.startswith('shutdown: 0 targets accepted')
+                         for t in _texts(logs, 'workspace_guard_node')), 10.0, spin,
+                 'shutdown summaries')
+    finally:
+        for n in (probe, kin, guard):
+            try:
+                ex.remove_node(n)
+            except Exception:  # noqa: BLE001 (already removed)
+                pass
+            n.destroy_node()
+        ex.shutdown()
