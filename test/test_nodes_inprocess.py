@@ -173,7 +173,8 @@ def test_block_mode_driver_to_kinematics(ros_context, harness_factory) -> None:
         Parameter('rate_hz', value=20000.0), Parameter('block.size', value=500),
         Parameter('block.decimation', value=100),
         Parameter('simulator.true_geometry', value='nominal')])
-    kin = KinematicsNode(context=ros_context)
+    kin = KinematicsNode(context=ros_context,
+                         parameter_overrides=[Parameter('block.enabled', value=True)])
     h = harness_factory(drv, kin)
     blocks = h.listen(PointCloud2, 'probe/points_block', depth=100)
     singles = h.listen(PoseWithCovarianceStamped, 'probe/pose')
@@ -238,3 +239,27 @@ def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_fa
     assert len(sim_points) == 1
     assert (sim_points[0].header.stamp.sec, sim_points[0].header.stamp.nanosec) == (
         divmod(hour_ago + 1000, 10**9))
+
+
+def test_block_topics_only_in_block_mode(ros_context) -> None:
+    """Per-sample mode (the default) advertises no *_block topic."""
+    per_sample = InterferometerNode(context=ros_context)
+    kin = KinematicsNode(context=ros_context)
+    block_kin = KinematicsNode('kin_blocks', context=ros_context, namespace='b',
+                               parameter_overrides=[Parameter('block.enabled', value=True)])
+    try:
+        names = {n for n, _ in kin.get_topic_names_and_types()}
+        for node in (per_sample, kin):
+            pubs = {n for n, _ in node.get_publisher_names_and_types_by_node(
+                node.get_name(), node.get_namespace())}
+            subs = {n for n, _ in node.get_subscriber_names_and_types_by_node(
+                node.get_name(), node.get_namespace())}
+            assert not any(t.endswith('_block') for t in pubs | subs), (pubs, subs)
+        pubs = {n for n, _ in block_kin.get_publisher_names_and_types_by_node('kin_blocks', '/b')}
+        subs = {n for n, _ in block_kin.get_subscriber_names_and_types_by_node('kin_blocks',
+                                                                                '/b')}
+        assert '/b/probe/points_block' in pubs and '/b/joint_states_block' in subs
+        assert '/joint_states_block' not in names
+    finally:
+        for n in (per_sample, kin, block_kin):
+            n.destroy_node()

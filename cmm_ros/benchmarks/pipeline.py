@@ -91,7 +91,8 @@ def run_inprocess(rate: float, block: int, duration: float, bag: Path,
     try:
         rec = SessionRecorder(bag, {t: 'sensor_msgs/msg/PointCloud2' for t in TOPICS},
                               context=ctx, depth=1000, compression=compression)
-        kin = KinematicsNode(context=ctx)
+        kin = KinematicsNode(context=ctx,
+                             parameter_overrides=[Parameter('block.enabled', value=True)])
         nodes = [rec, kin]
         for n in nodes:
             ex.add_node(n)
@@ -146,7 +147,8 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
                                           '--depth', '1000', '--compression', compression,
                                           '--ros-args', '--log-level',
                                           'warn'], 'session_recorder')
-    kin = Proc(exe('kinematics_node') + ['--ros-args', '--log-level', 'warn'], 'kinematics')
+    kin = Proc(exe('kinematics_node') + ['--ros-args', '--log-level', 'warn',
+                                         '-p', 'block.enabled:=true'], 'kinematics')
     procs = [rec, kin]
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=[])

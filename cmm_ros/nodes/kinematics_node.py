@@ -81,6 +81,9 @@ def node_specs() -> list[ParamSpec]:
                   'stamps are processed; a live machine sets e.g. 1.0', 's', 0.0, 3600.0),
         ParamSpec('hardware_id', 'cmm-kinematics', 'hardware_id in /diagnostics',
                   read_only=True),
+        ParamSpec('block.enabled', False, 'batched mode: also subscribe joint_states_block '
+                  'and publish probe/points_block (off: those topics are not advertised)',
+                  read_only=True),
     ]
 
 
@@ -103,7 +106,9 @@ class KinematicsNode(Node):
         self._pub_point = self.create_publisher(PointStamped, 'probe/point', qos)
         self._pub_pose = self.create_publisher(PoseWithCovarianceStamped, 'probe/pose', qos)
         bqos = data_qos(v['qos.block_depth'])
-        self._pub_block = self.create_publisher(PointCloud2, 'probe/points_block', bqos)
+        self.block_mode = bool(v['block.enabled'])
+        self._pub_block = (self.create_publisher(PointCloud2, 'probe/points_block', bqos)
+                           if self.block_mode else None)
         self._last_stamp = -1
         self._encoder = ProbeEncoder(self.frame_id)
         self._last_block_stamp = -1
@@ -112,8 +117,9 @@ class KinematicsNode(Node):
         self.diagnostics = diag.Diagnostics(self, v['hardware_id'], self._status)
         self._sub = self.create_subscription(JointState, 'joint_states', self._on_joint_state,
                                              qos)
-        self._sub_block = self.create_subscription(PointCloud2, 'joint_states_block',
-                                                   self._on_block, bqos)
+        self._sub_block = (self.create_subscription(PointCloud2, 'joint_states_block',
+                                                    self._on_block, bqos)
+                           if self.block_mode else None)
         g = self.geometry
         self.get_logger().info(
             f'ready: joint_states -> probe/point, probe/pose in {self.frame_id} '
@@ -245,7 +251,8 @@ class KinematicsNode(Node):
         except SampleError as exc:
             self.diagnostics.refuse(exc.reason, exc.detail)
             return
-        self._pub_block.publish(out)
+        if self._pub_block is not None:
+            self._pub_block.publish(out)
 
     def _status(self) -> tuple[int, str, dict[str, Any]]:
         d = self.diagnostics
