@@ -110,9 +110,14 @@ def diag_values(status: Any) -> dict[str, str]:
     return {kv.key: kv.value for kv in status.values}
 
 
+def _fq(name: str) -> str:
+    """Status names are fully qualified node names: 'kinematics_node' -> '/kinematics_node'."""
+    return name if name.startswith('/') else '/' + name
+
+
 def statuses(arrays: Iterable[Any], name: str) -> list[Any]:
-    """The DiagnosticStatus entries of node ``name`` in DiagnosticArray messages."""
-    return [s for arr in arrays for s in arr.status if s.name == name]
+    """The DiagnosticStatus entries of node ``name`` (root namespace unless fully qualified)."""
+    return [s for arr in arrays for s in arr.status if s.name == _fq(name)]
 
 
 def stamp_ns(msg: Any) -> int:
@@ -169,7 +174,7 @@ def bag_diagnostics(path: Path, name: str) -> list[tuple[int, dict[str, str]]]:
     out = []
     for m in iter_messages(path, '/diagnostics'):
         for s in deserialize_message(m.data, DiagnosticArray).status:
-            if s.name == name:
+            if s.name == _fq(name):
                 out.append((m.log_time_ns, diag_values(s)))
     return out
 

@@ -51,7 +51,7 @@ class _Rig:
         self.h.spin()
 
     def diag_reports(self, reason: str, count: int) -> bool:
-        for st in statuses(self.diags, self.node.get_name()):
+        for st in statuses(self.diags, self.node.get_fully_qualified_name()):
             if diag_values(st).get(f'rejected.{reason}') == str(count):
                 return True
         return False
@@ -331,10 +331,10 @@ def test_executables_refuse_bad_input_and_keep_going(probe, tmp_path) -> None:
             req.publish(_target(xyz, frame))
 
         def kin_reported() -> bool:
-            last = statuses(diags, 'kinematics_node')
+            last = statuses(diags, '/exe/kinematics_node')
             return bool(last) and diag_values(last[-1]).get('rejected_total') == '5'
         def done() -> bool:
-            grd_st = statuses(diags, 'workspace_guard_node')
+            grd_st = statuses(diags, '/exe/workspace_guard_node')
             return (len(points) >= 2 and len(rejected) >= 3 and bool(accepted)
                     and kin_reported() and bool(grd_st)
                     and diag_values(grd_st[-1]).get('rejected_total') == '3')
@@ -349,7 +349,7 @@ def test_executables_refuse_bad_input_and_keep_going(probe, tmp_path) -> None:
     finally:
         kin_rc, grd_rc = kin.stop(), grd.stop()
     assert [stamp_ns(p) for p in points] == [t + 10, t + 20]
-    kv = diag_values(statuses(diags, 'kinematics_node')[-1])
+    kv = diag_values(statuses(diags, '/exe/kinematics_node')[-1])
     assert {k: kv[k] for k in kv if k.startswith('rejected.')} == {
         'rejected.non_finite': '1', 'rejected.out_of_range': '1', 'rejected.wrong_names': '1',
         'rejected.wrong_length': '1', 'rejected.stamp_backwards': '1'}
@@ -377,7 +377,7 @@ def _invalid_values() -> list[tuple[str, object, str]]:
         else:
             out.append((spec.name, float(spec.low) - 1.0, 'below range'))
             out.append((spec.name, math.nan, 'NaN'))
-            out.append((spec.name, int(round(d)) or 1, 'integer for a double'))
+            out.append((spec.name, 'x', 'string for a double'))  # integers are accepted
     # cross-field checks of the core
     out.append(('geometry.l_min', 0.6, 'l_min >= l_max'))
     out.append(('geometry.frame_angle', [0.0, 0.0, 0.0], 'collinear joints'))
@@ -404,10 +404,10 @@ def test_invalid_parameter_refused_at_start_and_live(ros_context, name, value, w
         before = node.get_parameter(name).value
         res = node.set_parameters([Parameter(name, value=value)])[0]
         assert not res.successful
-        if what == 'integer for a double':
+        if what == 'string for a double':
             # refused by rclpy's static typing before our callback runs; the result is the
             # one for this parameter, but rclpy's reason does not repeat its name
-            assert 'Wrong parameter type' in res.reason and 'INTEGER' in res.reason
+            assert 'Wrong parameter type' in res.reason and 'STRING' in res.reason
         else:
             assert name in res.reason or (what == 'collinear joints'
                                           and 'collinear' in res.reason)

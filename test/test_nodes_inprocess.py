@@ -263,3 +263,13 @@ def test_block_topics_only_in_block_mode(ros_context) -> None:
     finally:
         for n in (per_sample, kin, block_kin):
             n.destroy_node()
+
+
+def test_diagnostics_status_names_are_fully_qualified(ros_context, harness_factory) -> None:
+    kin = KinematicsNode(context=ros_context, namespace='cmm')
+    guard = WorkspaceGuardNode(context=ros_context)
+    h = harness_factory(kin, guard)
+    diags = h.listen(DiagnosticArray, '/diagnostics')
+    names = lambda: {s.name for a in diags for s in a.status}  # noqa: E731
+    wait_for(lambda: {'/cmm/kinematics_node', '/workspace_guard_node'} <= names(), 5.0, h.spin,
+             'both nodes reporting')

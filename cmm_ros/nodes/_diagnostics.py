@@ -112,6 +112,7 @@ class Diagnostics:
         values.update(extra)
         msg = DiagnosticArray()
         msg.header.stamp = self._node.get_clock().now().to_msg()
-        msg.status = [status(f'{self._node.get_name()}', self.hardware_id, level, message,
-                             values)]
+        # the node's fully qualified name ('/cmm/kinematics_node'): unique per namespace
+        msg.status = [status(self._node.get_fully_qualified_name(), self.hardware_id, level,
+                             message, values)]
         self._pub.publish(msg)
