@@ -161,3 +161,22 @@ def test_replayed_joint_states_into_fresh_kinematics_node_reproduce_points(ros_c
     np.testing.assert_allclose(mine.values['point'], rec.values['point'], rtol=0, atol=1e-12)
     for n in (kin, sink, replay):
         n.destroy_node()
+
+
+@pytest.mark.multiprocess
+def test_bag_replay_prints_progress_while_playing(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path as _Path
+    bag = write_synthetic_session(tmp_path / 'two_s.mcap', n=2000, rate_hz=1000.0, seed=1)
+    exe = str(_Path(sys.executable).with_name('bag_replay'))
+    proc = subprocess.run([exe, str(bag), '--progress', '0.4'], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0].startswith(f'bag_replay: playing {bag}') and 'messages on' in lines[0]
+    progress = [ln for ln in lines if ' s (' in ln and 'messages published' in ln]
+    assert progress, proc.stderr  # a 2 s replay reports at least once every 0.4 s
+    done = [float(ln.split()[1]) for ln in progress]
+    assert done == sorted(done) and all(0.0 <= d <= 2.0 for d in done)
+    assert lines[-1].startswith('bag_replay: published')

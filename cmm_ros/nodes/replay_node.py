@@ -107,6 +107,8 @@ class BagReplay(Node):
         self.start_ns = self.info.start_ns + int(round(start_offset * 1e9))
         self.loop = loop
         self.published = dict.fromkeys(self.topics, 0)
+        #: Log time (ns) of the last message published (for progress reports).
+        self.position_ns = self.start_ns
         self.loops_done = 0
         self._stop = threading.Event()
         self.finished = threading.Event()
@@ -173,10 +175,19 @@ class BagReplay(Node):
             self._publish_clock(m.log_time_ns)
             self._pubs[m.topic].publish(m.data)
             self.published[m.topic] += 1
+            self.position_ns = m.log_time_ns
 
     def destroy_node(self) -> None:
         self.stop()
         super().destroy_node()
+
+
+def _progress_line(node: BagReplay, span: float) -> str:
+    done = max(node.position_ns - node.start_ns, 0) * 1e-9
+    pct = 100.0 * done / span if span > 0 else 100.0
+    loops = f', loop {node.loops_done + 1}' if node.loop else ''
+    return (f'bag_replay: {done:.1f} / {span:.1f} s ({pct:.0f} %), '
+            f'{sum(node.published.values())} messages published{loops}')
 
 
 def main(args: Sequence[str] | None = None) -> int:
@@ -197,14 +208,28 @@ def main(args: Sequence[str] | None = None) -> int:
     p.add_argument('--clock', action='store_true', help='publish /clock (sim time)')
     p.add_argument('--recover', action='store_true',
                    help='play the valid part of a truncated or damaged bag')
+    p.add_argument('--progress', type=float, default=1.0, metavar='S',
+                   help='print a progress line every S seconds (default 1; 0 = off)')
     opts = p.parse_args(argv)
+    if not opts.progress >= 0:
+        print(f'bag_replay: error: --progress must be >= 0 s, got {opts.progress!r}',
+              file=sys.stderr)
+        return 2
     rclpy.init(args=['bag_replay', *ros_args])
     node = None
     try:
         node = BagReplay(opts.bag, opts.topics, rate=opts.rate, start_offset=opts.start,
                          loop=opts.loop, clock=opts.clock, recover=opts.recover)
+        span = max(node.info.end_ns - node.start_ns, 0) * 1e-9
+        total = sum(node.info.topics[t].count for t in node.topics)
+        print(f'bag_replay: playing {opts.bag} ({span:.1f} s of bag time, {total} messages on '
+              f'{len(node.topics)} topics) at x{opts.rate:g}', file=sys.stderr, flush=True)
+        next_report = time.monotonic() + opts.progress
         while rclpy.ok() and not node.finished.is_set():
             rclpy.spin_once(node, timeout_sec=0.1)
+            if opts.progress and time.monotonic() >= next_report:
+                next_report += opts.progress
+                print(_progress_line(node, span), file=sys.stderr, flush=True)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, OSError, BagReadError) as exc:
