@@ -5,11 +5,13 @@ legs, platform and covariance ellipsoid must be drawn in the 3-D panel, which th
 not for a bag without markers.
 
 Needs ``chromium`` (Debian) and ``npm ci`` in test/browser (``.ci/run`` installs both);
-skipped with the reason otherwise.
+skipped with the reason otherwise, except under CI (``CI=true``), where a missing
+prerequisite fails the test instead of hiding it.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -18,7 +20,8 @@ from _browser import BUNDLE, Browser, chromium, colour_pixels, serve
 from conftest import REPO
 
 pytestmark = [pytest.mark.slow, pytest.mark.ros]
-if chromium() is None or not BUNDLE.is_file():
+_MISSING = chromium() is None or not BUNDLE.is_file()
+if _MISSING and os.environ.get('CI') != 'true':
     pytestmark.append(pytest.mark.skip(
         reason='needs chromium (apt-get install chromium) and `npm ci` in test/browser'))
 
@@ -39,6 +42,8 @@ def _bag(tmp: Path, viz: bool) -> Path:
 
 
 def _render(bag: Path, png: Path, want_all: bool, wait: float = 60.0) -> dict[str, int]:
+    assert not _MISSING, ('CI: chromium or test/browser/node_modules missing '
+                          '(.ci/run installs them)')
     browser = Browser()
     try:
         with serve({'/layout.json': LAYOUT, '/bag.mcap': bag}) as url:

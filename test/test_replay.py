@@ -180,3 +180,34 @@ def test_bag_replay_prints_progress_while_playing(tmp_path):
     done = [float(ln.split()[1]) for ln in progress]
     assert done == sorted(done) and all(0.0 <= d <= 2.0 for d in done)
     assert lines[-1].startswith('bag_replay: published')
+
+
+
+def test_replay_skips_uninstalled_types_like_tf_static(ros_context, tmp_path):
+    """Every recorded bag holds /tf_static; without tf2_msgs it is left out, not fatal."""
+    from cmm_ros.bag.tf import write_static_transforms
+    from cmm_ros.bag.writer import BagWriter
+    from cmm_ros.nodes.replay_node import BagReplay as _Replay
+    path = tmp_path / 'tf.mcap'
+    src = write_synthetic_session(tmp_path / 'src.mcap', n=50, rate_hz=1000.0, seed=2)
+    from cmm_ros.bag.reader import iter_messages
+    with BagWriter(path) as w:
+        write_static_transforms(w, 10**18)
+        w.add_topic('/joint_states', 'sensor_msgs/msg/JointState')
+        for m in iter_messages(src, ['/joint_states']):
+            w.write('/joint_states', m.data, m.log_time_ns)
+    tf_installed = True
+    try:
+        import tf2_msgs.msg  # noqa: F401
+    except ImportError:
+        tf_installed = False
+    node = _Replay(path, autostart=False, context=ros_context)
+    try:
+        assert '/joint_states' in node.topics
+        if not tf_installed:
+            assert node.skipped == {'/tf_static': 'tf2_msgs/msg/TFMessage'}
+            with pytest.raises(ValueError, match='not installed'):
+                _Replay(path, ['/tf_static'], autostart=False, context=ros_context,
+                        node_name='explicit')
+    finally:
+        node.destroy_node()

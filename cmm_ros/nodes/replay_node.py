@@ -91,11 +91,22 @@ class BagReplay(Node):
         remap = remap or {}
         self._pubs: dict[str, Any] = {}
         self.qos: dict[str, QoSProfile] = {}
-        for t in self.topics:
+        #: Topics left out because their message package is not installed (e.g.
+        #: /tf_static: no tf2_msgs wheel on PyPI); only when no topic list was given.
+        self.skipped: dict[str, str] = {}
+        for t in list(self.topics):
             ti = self.info.topics[t]
+            try:
+                cls = message_class(ti.type)
+            except ValueError:
+                if wanted is not None:
+                    raise
+                self.skipped[t] = ti.type
+                self.topics.remove(t)
+                self.get_logger().warn(f'not replaying {t}: {ti.type} is not installed')
+                continue
             self.qos[t] = replay_profile(ti.offered_qos_profiles)
-            self._pubs[t] = self.create_publisher(message_class(ti.type), remap.get(t, t),
-                                                  self.qos[t])
+            self._pubs[t] = self.create_publisher(cls, remap.get(t, t), self.qos[t])
         self._clock_pub = None
         if clock:
             from rosgraph_msgs.msg import Clock
