@@ -156,4 +156,6 @@ def test_localhost_discovery_does_not_cross_the_link(two_hosts, tmp_path) -> Non
         rcs = [sim.stop(), rec.stop()]
     assert rcs == [0, 0]
     info = bag_info(bag)
-    assert info.complete and info.message_count == 0, info.topics
+    # nothing crossed the link: the only message is the recorder's own /tf_static
+    received = {t: i.count for t, i in info.topics.items() if t != '/tf_static'}
+    assert info.complete and sum(received.values()) == 0, info.topics
