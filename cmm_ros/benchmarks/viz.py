@@ -73,7 +73,7 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
         pub = src.create_publisher(PoseWithCovarianceStamped, 'probe/pose', qos)
         ex.add_node(src)
 
-        def push(count_fn: Any) -> float:
+        def push(count_fn: Any, min_fraction: float = 0.9) -> float:
             deadline = time.monotonic() + 10.0
             while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.01)
@@ -86,7 +86,7 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
             while count_fn() - start_count < samples and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.01)
             got = count_fn() - start_count
-            if got < 0.9 * samples:
+            if got < min_fraction * samples:
                 raise RuntimeError(f'only {got} of {samples} samples arrived')
             return (time.process_time() - t0) / samples
 
@@ -120,11 +120,29 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
         t_machine = median_time(machine, repeats) / 50
         ex.remove_node(viz)
         viz.destroy_node()
+        t_bridge = float('nan')
+        got_bridge = float('nan')
+        try:  # cmm view's bridge (foxglove-sdk): raw intake + throttled forwarding
+            from ..view import FoxgloveBridge, start_server
+            server = start_server('127.0.0.1', 0)
+            bridge = FoxgloveBridge({'probe/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped'},
+                                    max_rate=30.0, context=ctx)
+            ex.add_node(bridge)
+            # a viewer keeps the newest: its depth-10 queue may drop under this burst
+            t_bridge = push(lambda: bridge.received['/probe/pose'], min_fraction=0.5)
+            got_bridge = bridge.received['/probe/pose'] / samples
+            ex.remove_node(bridge)
+            bridge.destroy_node()
+            server.stop()
+        except (ImportError, RuntimeError) as exc:
+            print(f'cmm view bridge not measured: {exc}')
         ex.remove_node(src)
         src.destroy_node()
         ex.shutdown()
         out = {'per_sample_null_us': t_null * 1e6, 'per_sample_viz_us': t_viz * 1e6,
-               'viz_probe_tick_us': t_tick * 1e6, 'viz_machine_us': t_machine * 1e6}
+               'viz_probe_tick_us': t_tick * 1e6, 'viz_machine_us': t_machine * 1e6,
+               'per_sample_view_bridge_us': t_bridge * 1e6,
+               'view_bridge_taken_fraction': got_bridge}
         out['core_fraction_1khz_30hz'] = (
             (t_viz - t_null) * 1000.0 + t_tick * 30.0 + t_machine * 2.0)
     finally:
@@ -146,6 +164,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           f'{node["per_sample_null_us"]:.1f} us, viz_node {node["per_sample_viz_us"]:.1f} us')
     print(f'one viz/probe MarkerArray (build + publish): {node["viz_probe_tick_us"]:.0f} us; '
           f'one viz/machine: {node["viz_machine_us"]:.0f} us')
+    print(f'cmm view bridge (foxglove-sdk, no client): {node["per_sample_view_bridge_us"]:.1f} '
+          f'us per published probe/pose sample ({node["view_bridge_taken_fraction"]:.0%} taken '
+          'in, the rest dropped by its depth-10 queue), forwarded at <= 30 Hz')
     print(f'viz_node at 1 kHz probe/pose, 30 Hz viz/probe, 2 Hz viz/machine: '
           f'~{node["core_fraction_1khz_30hz"] * 100:.1f} % of a core beyond the baseline '
           'subscriber')
