@@ -21,10 +21,8 @@ pytestmark = pytest.mark.ros
 class _Client:
     """Foxglove WebSocket protocol client (JSON ops, binary message data op 0x01)."""
 
-    def __init__(self, url: str):
-        self.ws = ws_client.connect(url, subprotocols=['foxglove.sdk.v1',
-                                                       'foxglove.websocket.v1'],
-                                    open_timeout=10)
+    def __init__(self, ws):
+        self.ws = ws
         self.channels: dict[str, dict] = {}
         self.messages: dict[int, list[bytes]] = {}
         self._subs: dict[int, str] = {}
@@ -80,53 +78,54 @@ def test_websocket_client_decodes_the_scene(ros_context) -> None:
             ex.spin_once(timeout_sec=0.02)
     thread = threading.Thread(target=spin, daemon=True)
     thread.start()
-    client = None
     try:
-        client = _Client(f'ws://127.0.0.1:{server.port}')
-        wait_for(lambda: {'/viz/probe', '/viz/machine', '/tf_static'} <= set(client.channels),
-                 10.0, client.pump, 'advertised channels')
-        ch = client.channels['/viz/probe']
-        assert ch['encoding'] == 'cdr' and ch['schemaName'] == 'visualization_msgs/msg/MarkerArray'
-        assert ch['schemaEncoding'] == 'ros2msg'
-        sid_probe = client.subscribe('/viz/probe')
-        sid_machine = client.subscribe('/viz/machine')
-        sid_tf = client.subscribe('/tf_static')
-        pub = src.create_publisher(PoseWithCovarianceStamped, 'probe/pose', data_qos())
-        wait_for(lambda: pub.get_subscription_count() >= 2, 10.0, None, 'probe/pose matched')
-        cfg = CmmConfig()
-        point = np.array([0.01, 0.02, 0.41])
-        cov = np.asarray(output_covariance(point, cfg.geometry,
-                                           cfg.parameter_covariance)).reshape(3, 3)
-        # 1 kHz for 1 s: the bridge forwards viz/probe (<= 30 Hz) and throttles probe/pose
-        t0 = time.monotonic()
-        for i in range(1000):
-            pub.publish(pose_with_covariance(ns_to_stamp(10**9 + i * 10**6), 'cmm_frame',
-                                             point, cov))
-            while time.monotonic() < t0 + (i + 1) * 1e-3:
-                client.pump(0)
-        wait_for(lambda: all(client.messages.get(s) for s in (sid_probe, sid_machine, sid_tf)),
-                 10.0, client.pump, 'scene messages')
-        ts = get_typestore(Stores.ROS2_JAZZY)
-        arr = ts.deserialize_cdr(client.messages[sid_probe][-1],
-                                 'visualization_msgs/msg/MarkerArray')
-        ell = next(m for m in arr.markers if m.ns == 'ellipsoid')
-        o = ell.pose.orientation
-        back = ellipsoid_covariance([ell.scale.x, ell.scale.y, ell.scale.z],
-                                    [o.x, o.y, o.z, o.w], 30000.0)
-        np.testing.assert_allclose(back, cov, atol=1e-6 * np.abs(cov).max())
-        machine = ts.deserialize_cdr(client.messages[sid_machine][-1],
+        with ws_client.connect(f'ws://127.0.0.1:{server.port}', open_timeout=10,
+                               subprotocols=['foxglove.sdk.v1',
+                                             'foxglove.websocket.v1']) as ws:
+            client = _Client(ws)
+            wait_for(lambda: {'/viz/probe', '/viz/machine', '/tf_static'} <= set(client.channels),
+                     10.0, client.pump, 'advertised channels')
+            ch = client.channels['/viz/probe']
+            assert ch['encoding'] == 'cdr'
+            assert ch['schemaName'] == 'visualization_msgs/msg/MarkerArray'
+            assert ch['schemaEncoding'] == 'ros2msg'
+            sid_probe = client.subscribe('/viz/probe')
+            sid_machine = client.subscribe('/viz/machine')
+            sid_tf = client.subscribe('/tf_static')
+            pub = src.create_publisher(PoseWithCovarianceStamped, 'probe/pose', data_qos())
+            wait_for(lambda: pub.get_subscription_count() >= 2, 10.0, None, 'probe/pose matched')
+            cfg = CmmConfig()
+            point = np.array([0.01, 0.02, 0.41])
+            cov = np.asarray(output_covariance(point, cfg.geometry,
+                                               cfg.parameter_covariance)).reshape(3, 3)
+            # 1 kHz for 1 s: the bridge forwards viz/probe (<= 30 Hz) and throttles probe/pose
+            t0 = time.monotonic()
+            for i in range(1000):
+                pub.publish(pose_with_covariance(ns_to_stamp(10**9 + i * 10**6), 'cmm_frame',
+                                                 point, cov))
+                while time.monotonic() < t0 + (i + 1) * 1e-3:
+                    client.pump(0)
+            wait_for(lambda: all(client.messages.get(s) for s in (sid_probe, sid_machine, sid_tf)),
+                     10.0, client.pump, 'scene messages')
+            ts = get_typestore(Stores.ROS2_JAZZY)
+            arr = ts.deserialize_cdr(client.messages[sid_probe][-1],
                                      'visualization_msgs/msg/MarkerArray')
-        assert {'legs', 'platform', 'frame', 'envelope'} <= {m.ns for m in machine.markers}
-        tf = ts.deserialize_cdr(client.messages[sid_tf][-1], 'tf2_msgs/msg/TFMessage')
-        assert tf.transforms[0].header.frame_id == 'cmm_base'
-        # throttled: at most 20 Hz per topic over the ~1 s of input (+ slack of one period)
-        elapsed = time.monotonic() - t0
-        # (the bridge's depth-10 subscription may drop samples: a viewer needs the newest)
-        assert bridge.received['/probe/pose'] > bridge.sent['/probe/pose'] >= 1
-        assert bridge.sent['/probe/pose'] <= 20.0 * elapsed + 2
+            ell = next(m for m in arr.markers if m.ns == 'ellipsoid')
+            o = ell.pose.orientation
+            back = ellipsoid_covariance([ell.scale.x, ell.scale.y, ell.scale.z],
+                                        [o.x, o.y, o.z, o.w], 30000.0)
+            np.testing.assert_allclose(back, cov, atol=1e-6 * np.abs(cov).max())
+            machine = ts.deserialize_cdr(client.messages[sid_machine][-1],
+                                         'visualization_msgs/msg/MarkerArray')
+            assert {'legs', 'platform', 'frame', 'envelope'} <= {m.ns for m in machine.markers}
+            tf = ts.deserialize_cdr(client.messages[sid_tf][-1], 'tf2_msgs/msg/TFMessage')
+            assert tf.transforms[0].header.frame_id == 'cmm_base'
+            # throttled: at most 20 Hz per topic over the ~1 s of input (+ slack of one period)
+            elapsed = time.monotonic() - t0
+            # (the bridge's depth-10 subscription may drop samples: a viewer needs the newest)
+            assert bridge.received['/probe/pose'] > bridge.sent['/probe/pose'] >= 1
+            assert bridge.sent['/probe/pose'] <= 20.0 * elapsed + 2
     finally:
-        if client is not None:
-            client.ws.close()
         stop.set()
         thread.join(5)
         for n in (viz, bridge, src):
