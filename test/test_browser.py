@@ -41,13 +41,23 @@ def _bag(tmp: Path, viz: bool) -> Path:
     return bag
 
 
+def _rfc3339(ns: int) -> str:
+    import datetime
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    day = datetime.datetime.fromtimestamp(sec, datetime.UTC)
+    return day.strftime('%Y-%m-%dT%H:%M:%S') + f'.{nsec:09d}Z'
+
+
 def _render(bag: Path, png: Path, want_all: bool, wait: float = 60.0) -> dict[str, int]:
     assert not _MISSING, ('CI: chromium or test/browser/node_modules missing '
                           '(.ci/run installs them)')
     browser = Browser()
     try:
+        from cmm_ros.bag.reader import bag_info
+        seek = _rfc3339(bag_info(bag).end_ns - 100_000_000)  # near the end: every panel has data
         with serve({'/layout.json': LAYOUT, '/bag.mcap': bag}) as url:
-            browser.goto(f'{url}/index.html?ds=remote-file&ds.url={url}/bag.mcap&layoutId=cmm')
+            browser.goto(f'{url}/index.html?ds=remote-file&ds.url={url}/bag.mcap&layoutId=cmm'
+                         f'&time={seek}')
             deadline = time.monotonic() + wait
             loaded_at = None
             counts: dict[str, int] = {}
