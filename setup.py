@@ -15,6 +15,9 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE + '/config/fastdds', glob('config/fastdds/*.xml')),
+        ('share/' + PACKAGE + '/config/artifacts', glob('config/artifacts/*.yaml')),
+        ('share/' + PACKAGE + '/config/plans', glob('config/plans/*.yaml')),
+        ('share/' + PACKAGE + '/config/foxglove', glob('config/foxglove/*.json')),
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'matplotlib', 'mcap', 'PyYAML', 'tqdm',
@@ -33,6 +36,7 @@ setup(
             'workspace_guard_node = cmm_ros.nodes.workspace_guard_node:main',
             'session_recorder = cmm_ros.nodes.recorder_node:main',
             'bag_replay = cmm_ros.nodes.replay_node:main',
+            'viz_node = cmm_ros.nodes.viz_node:main',
         ],
     },
 )

@@ -275,7 +275,7 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                 extra_nodes_factory: ExtraNodesFactory | None = None,
                 log: Callable[[str], None] = print,
                 executor: str = 'events',
-                true_geometry: Geometry | None = None) -> SessionResult:
+                true_geometry: Geometry | None = None, viz: bool = True) -> SessionResult:
     """Run ``plan`` on the in-process stack and return the measurements.
 
     Parameters
@@ -316,6 +316,8 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         The virtual machine, given explicitly (``simulator.true_geometry: explicit``):
         the same machine can be measured with another configuration (e.g. calibrated
         parameters), which a draw from the configured nominal would not give.
+    viz : bool
+        Also run ``viz_node`` (``viz/machine``, ``viz/probe`` markers, recorded).
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticStatus
@@ -378,6 +380,9 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         guard_node = WorkspaceGuardNode(context=context, parameter_overrides=guard)
         driver = rclpy.create_node('session_driver', context=context)
         nodes = [interferometer, kinematics, guard_node, driver]
+        if viz:  # markers of the machine and the covariance ellipsoid (cmm_ros.nodes.viz_node)
+            from .nodes.viz_node import VizNode
+            nodes.append(VizNode(context=context, parameter_overrides=shared))
         if extra_nodes_factory is not None:
             metadata = {
                 'nominal': config.to_parameters(),

@@ -121,6 +121,9 @@ def node_specs() -> list[ParamSpec]:
         ParamSpec('noise_sigma', 1e-9, 'interferometer noise per reading (1 sigma, random, '
                   'independent per sample); its part J_l diag(noise_sigma^2) J_l^T is added to '
                   'the systematic J Lambda_p J^T on probe/pose', 'm', 0.0, 1e-6),
+        ParamSpec('block.enabled', False, 'batched mode: also subscribe joint_states_block '
+                  'and publish probe/points_block (off: those topics are not advertised)',
+                  read_only=True),
     ]
 
 
@@ -143,7 +146,9 @@ class KinematicsNode(Node):
         self._pub_point = self.create_publisher(PointStamped, 'probe/point', qos)
         self._pub_pose = self.create_publisher(PoseWithCovarianceStamped, 'probe/pose', qos)
         bqos = data_qos(v['qos.block_depth'])
-        self._pub_block = self.create_publisher(PointCloud2, 'probe/points_block', bqos)
+        self.block_mode = bool(v['block.enabled'])
+        self._pub_block = (self.create_publisher(PointCloud2, 'probe/points_block', bqos)
+                           if self.block_mode else None)
         self._last_stamp = -1
         self._last_point: tuple[float, float, float] | None = None
         self._encoder = ProbeEncoder(self.frame_id)
@@ -189,9 +194,14 @@ class KinematicsNode(Node):
         """Subscribe the leg streams: from here on every accepted sample is published."""
         self._sub = self.create_subscription(JointState, 'joint_states', self._on_joint_state,
                                              self._sub_qos)
-        self._sub_block = self.create_subscription(PointCloud2, 'joint_states_block',
-                                                   self._on_block, self._sub_bqos)
+        self._sub_block = (self.create_subscription(PointCloud2, 'joint_states_block',
+                                                    self._on_block, self._sub_bqos)
+                           if self.block_mode else None)
         self.state = 'measuring'
+        g = self.geometry
+        self.get_logger().info(
+            f'ready: joint_states -> probe/point, probe/pose in {self.frame_id} '
+            f'(geometry {g.name}, legs [{g.l_min:g}, {g.l_max:g}] m)')
 
     def _configure(self, params: NodeParameters) -> None:
         cfg = params.config
@@ -277,6 +287,9 @@ class KinematicsNode(Node):
                 self._raise(status, msg)
         except SampleError as exc:
             self.diagnostics.refuse(exc.reason, exc.detail)
+            self.get_logger().warn(f'refused sample ({exc.reason}): {exc.detail} '
+                                   f'[{sum(self.diagnostics.rejected.values())} refused so far]',
+                                   throttle_duration_sec=1.0)
             return
         self._last_stamp = stamp_ns
         self._last_point = (x, y, z)
@@ -343,7 +356,8 @@ class KinematicsNode(Node):
         except SampleError as exc:
             self.diagnostics.refuse(exc.reason, exc.detail)
             return
-        self._pub_block.publish(out)
+        if self._pub_block is not None:
+            self._pub_block.publish(out)
 
     def _status(self) -> tuple[int, str, dict[str, Any]]:
         d = self.diagnostics
@@ -394,6 +408,13 @@ class KinematicsNode(Node):
                 out[f'{name}.{axis}'] = float(np.sqrt(max(cov[i, i], 0.0)))
             out[f'{name}.principal'] = float(principal_sigma(cov))
         return out
+
+
+    def destroy_node(self) -> None:
+        d = self.diagnostics
+        self.get_logger().info(f'shutdown: {d.count} samples solved, {self.blocks} blocks, '
+                               f'refused {dict(d.rejected) or "none"}')
+        super().destroy_node()
 
 
 def main(args: Sequence[str] | None = None) -> int:

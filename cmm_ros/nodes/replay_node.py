@@ -44,6 +44,7 @@ from rclpy.qos import QoSProfile
 
 from ..bag.qos import replay_profile
 from ..bag.reader import DEFAULT_LIMITS, BagReadError, Limits, bag_info, iter_messages
+from ..bag.tf import TF_TYPE
 from ..bag.trust import UntrustedBag, check_topic
 from . import prepare_process
 
@@ -164,7 +165,22 @@ class BagReplay(Node):
         remap = remap or {}
         self._pubs: dict[str, Any] = {}
         self.qos: dict[str, QoSProfile] = {}
-        classes = {t: trusted_message_class(self.info.topics[t]) for t in self.topics}
+        #: Topics left out because their message package is not installed: only the
+        #: stack's own /tf_static (tf2_msgs/msg/TFMessage: no tf2_msgs wheel on PyPI, the
+        #: recorder writes it itself), and only when no topic list was given. Any other
+        #: type that is not installed is refused (never imported).
+        self.skipped_types: dict[str, str] = {}
+        classes: dict[str, Any] = {}
+        for t in list(self.topics):
+            ti = self.info.topics[t]
+            try:
+                classes[t] = trusted_message_class(ti)
+            except UntrustedBag:
+                if wanted is not None or ti.type != TF_TYPE or _installed(TF_TYPE):
+                    raise
+                self.skipped_types[t] = ti.type
+                self.topics.remove(t)
+                self.get_logger().warning(f'not replaying {t}: {ti.type} is not installed')
         for t in self.topics:
             ti = self.info.topics[t]
             self.qos[t] = replay_profile(ti.offered_qos_profiles)
@@ -190,6 +206,8 @@ class BagReplay(Node):
         self.start_ns = self.info.start_ns + int(round(start_offset * 1e9))
         self.loop = loop
         self.published = dict.fromkeys(self.topics, 0)
+        #: Log time (ns) of the last message published (for progress reports).
+        self.position_ns = self.start_ns
         self.loops_done = 0
         self._stop = threading.Event()
         self.finished = threading.Event()
@@ -315,6 +333,7 @@ class BagReplay(Node):
                 self.unmatched[m.topic] += 1
             pub.publish(m.data)
             self.published[m.topic] += 1
+            self.position_ns = m.log_time_ns
             played += 1
         return played
 
@@ -330,11 +349,29 @@ class BagReplay(Node):
                          f'shortened to it (longest {self.longest_gap_s:.3f} s)')
         for s in self.skipped:
             lines.append(f'skipped {s}')
+        for t, typ in self.skipped_types.items():
+            lines.append(f'not replayed: {t} ({typ} is not installed)')
         return lines
 
     def destroy_node(self) -> None:
         self.stop()
         super().destroy_node()
+
+
+def _installed(type_name: str) -> bool:
+    pkg, ns, name = type_name.split('/')
+    try:
+        return hasattr(importlib.import_module(f'{pkg}.{ns}'), name)
+    except ImportError:
+        return False
+
+
+def _progress_line(node: BagReplay, span: float) -> str:
+    done = max(node.position_ns - node.start_ns, 0) * 1e-9
+    pct = 100.0 * done / span if span > 0 else 100.0
+    loops = f', loop {node.loops_done + 1}' if node.loop else ''
+    return (f'bag_replay: {done:.1f} / {span:.1f} s ({pct:.0f} %), '
+            f'{sum(node.published.values())} messages published{loops}')
 
 
 def main(args: Sequence[str] | None = None) -> int:
@@ -372,7 +409,13 @@ def main(args: Sequence[str] | None = None) -> int:
     p.add_argument('--max-message-mib', type=float, default=None, metavar='MIB',
                    help=f'largest message published (default '
                         f'{DEFAULT_LIMITS.max_message_bytes >> 20})')
+    p.add_argument('--progress', type=float, default=1.0, metavar='S',
+                   help='print a progress line every S seconds (default 1; 0 = off)')
     opts = p.parse_args(argv)
+    if not opts.progress >= 0:
+        print(f'bag_replay: error: --progress must be >= 0 s, got {opts.progress!r}',
+              file=sys.stderr)
+        return 2
     status = prepare_process('bag_replay', ros_args)
     if status is not None:
         return status
@@ -401,8 +444,16 @@ def main(args: Sequence[str] | None = None) -> int:
             print('bag_replay: not replaying command topics '
                   f'{", ".join(node.skipped_commands)} (--include-commands to replay them)',
                   file=sys.stderr)
+        span = max(node.info.end_ns - node.start_ns, 0) * 1e-9
+        total = sum(node.info.topics[t].count for t in node.topics)
+        print(f'bag_replay: playing {opts.bag} ({span:.1f} s of bag time, {total} messages on '
+              f'{len(node.topics)} topics) at x{opts.rate:g}', file=sys.stderr, flush=True)
+        next_report = time.monotonic() + opts.progress
         while rclpy.ok() and not node.finished.is_set():
             rclpy.spin_once(node, timeout_sec=0.1)
+            if opts.progress and time.monotonic() >= next_report:
+                next_report += opts.progress
+                print(_progress_line(node, span), file=sys.stderr, flush=True)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, OSError, BagReadError) as exc:  # UntrustedBag is a ValueError

@@ -125,6 +125,9 @@ class WorkspaceGuardNode(Node):
         # steady clock: also polls under use_sim_time before any /clock
         self._poll = self.create_timer(POLL_PERIOD, self._poll_requests,
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+        lim = self.guard.limits
+        self.get_logger().info(f'ready: target/request -> target/accepted | target/rejected '
+                               f'(principal sigma <= {lim.sigma_max * 1e6:g} um)')
 
     def _configure(self, params: NodeParameters) -> None:
         self.guard = WorkspaceGuard(params.config, _limits(params.values))
@@ -145,6 +148,9 @@ class WorkspaceGuardNode(Node):
             self._on_request(taken[0])
 
     def destroy_node(self) -> None:
+        d = self.diagnostics
+        self.get_logger().info(f'shutdown: {d.count} targets accepted, refused '
+                               f'{dict(d.rejected) or "none"}')
         if self._requests is not None:
             self._requests.destroy_when_not_in_use()
             self._requests = None
@@ -203,6 +209,10 @@ class WorkspaceGuardNode(Node):
         numbers = ', '.join(f'{k}={v:.6g}' for k, v in decision.values.items()
                             if math.isfinite(v))
         self.diagnostics.refuse(reason, numbers)
+        p = msg.point
+        self.get_logger().warn(f'refused target ({p.x:.6g}, {p.y:.6g}, {p.z:.6g}) m in '
+                               f'{msg.header.frame_id!r}: {reason} ({numbers})',
+                               throttle_duration_sec=0.2)
         values: dict[str, Any] = {'frame_id': msg.header.frame_id,
                                   'stamp_ns': msg.header.stamp.sec * 1_000_000_000
                                   + msg.header.stamp.nanosec}
