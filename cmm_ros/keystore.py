@@ -43,6 +43,7 @@ _COMMON_PUBLISH = ('rt/rosout', 'rt/parameter_events', 'ros_discovery_info')
 _COMMON_SUBSCRIBE = ('rt/parameter_events', 'ros_discovery_info')
 
 _BLOCKS = ('joint_states_block', 'probe/points_block')
+_VIZ = ('viz/machine', 'viz/probe')
 
 
 @dataclass(frozen=True)
@@ -66,23 +67,25 @@ PROCESSES: dict[str, Process] = {
     'workspace_guard_node': Process(('workspace_guard_node',),
                                     ('target/accepted', 'target/rejected', '/diagnostics'),
                                     ('target/request',)),
+    'viz_node': Process(('viz_node',), _VIZ,
+                        ('probe/pose', 'target/request', 'target/accepted', 'target/rejected')),
     'session_recorder': Process(('session_recorder',), (),
                                 ('joint_states', 'probe/point', 'probe/pose', 'target/request',
                                  'target/accepted', 'target/rejected', '/diagnostics',
-                                 *_BLOCKS)),
+                                 *_BLOCKS, *_VIZ)),
     # no command topic: a replay must not move the machine (bag_replay's default)
     'bag_replay': Process(('bag_replay',),
                           ('joint_states', 'probe/point', 'probe/pose', 'target/rejected',
-                           '/diagnostics', '/clock', *_BLOCKS), ()),
+                           '/diagnostics', '/clock', *_BLOCKS, *_VIZ), ()),
     # `cmm session`: the whole stack, its scripted driver and the recorder in one process
     'session': Process(('interferometer_node', 'kinematics_node', 'workspace_guard_node',
-                        'session_driver', 'session_recorder'),
+                        'viz_node', 'session_driver', 'session_recorder'),
                        ('joint_states', 'joint_states_block', 'probe/point', 'probe/pose',
                         'probe/points_block', 'target/request', 'target/accepted',
-                        'target/rejected', '/diagnostics'),
+                        'target/rejected', '/diagnostics', *_VIZ),
                        ('joint_states', 'joint_states_block', 'probe/point', 'probe/pose',
                         'probe/points_block', 'target/request', 'target/accepted',
-                        'target/rejected', '/diagnostics')),
+                        'target/rejected', '/diagnostics', *_VIZ)),
 }
 
 

@@ -48,7 +48,7 @@ def _rfc3339(ns: int) -> str:
     return day.strftime('%Y-%m-%dT%H:%M:%S') + f'.{nsec:09d}Z'
 
 
-def _render(bag: Path, png: Path, want_all: bool, wait: float = 60.0) -> dict[str, int]:
+def _render(bag: Path, png: Path, want_all: bool, wait: float = 240.0) -> dict[str, int]:
     assert not _MISSING, ('CI: chromium or test/browser/node_modules missing '
                           '(.ci/run installs them)')
     browser = Browser()

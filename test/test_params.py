@@ -88,7 +88,9 @@ def test_live_change_refused_with_reason_and_valid_one_applied(ros_context) -> N
 
 def test_integers_accepted_for_double_parameters(ros_context) -> None:
     """`-p geometry.l_max:=1`, `l_max: 1` in YAML, `ros2 param set ... 1`: ints are doubles."""
+    # (live changes allowed: the geometry is locked at start by default)
     node = WorkspaceGuardNode(context=ros_context, parameter_overrides=[
+        Parameter('allow_live_changes', value=True),
         Parameter('geometry.l_max', value=1), Parameter('geometry.leg_offset', value=[0, 0, 0])])
     try:
         assert node.get_parameter('geometry.l_max').value == 1.0

@@ -247,8 +247,10 @@ def test_wait_for_subscribers_is_bounded(tmp_path) -> None:
                          capture_output=True, text=True, timeout=60, env=ros_env())
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and 'Traceback' not in res.stderr, res.stderr
-    assert lines[0].startswith('bag_replay: error: timed out after 1 s waiting for 1 '
+    # the start and progress lines, then one error line naming the problem
+    assert lines[0].startswith('bag_replay: playing ') and 'Traceback' not in res.stderr
+    assert [ln for ln in lines if 'error' in ln] == lines[-1:], res.stderr
+    assert lines[-1].startswith('bag_replay: error: timed out after 1 s waiting for 1 '
                                'subscriber(s): /joint_states has 0'), lines
 
 
@@ -285,7 +287,7 @@ def test_bag_replay_prints_progress_while_playing(tmp_path):
     assert progress, proc.stderr  # a 2 s replay reports at least once every 0.4 s
     done = [float(ln.split()[1]) for ln in progress]
     assert done == sorted(done) and all(0.0 <= d <= 2.0 for d in done)
-    assert lines[-1].startswith('bag_replay: /joint_states: published 2000 ')
+    assert any(ln.startswith('bag_replay: /joint_states: published 2000 ') for ln in lines)
 
 
 

@@ -162,7 +162,8 @@ def test_guard_counts_requests_it_dropped(ros_context, harness) -> None:
 # ---------------------------------------------------------------- kinematics stamps
 
 def test_future_stamp_refused_and_does_not_block_later_samples(ros_context, harness) -> None:
-    kin = KinematicsNode(context=ros_context)          # max_sample_age 0 (the default)
+    kin = KinematicsNode(context=ros_context,          # max_sample_age 0 (the default)
+                         parameter_overrides=[Parameter('block.enabled', value=True)])
     h = harness(kin)
     points = h.listen(PointStamped, 'probe/point')
     blocks = h.listen(PointCloud2, 'probe/points_block')
