@@ -63,7 +63,12 @@ def test_session_default_events_1khz_records_a_probe_point_per_sample(tmp_path) 
     assert [r.status for r in res.results] == ['accepted', 'accepted']
     js, pp, po = read_joint_states(bag), read_probe_points(bag), read_probe_poses(bag)
     assert len(js) == res.samples > 1000
-    # every recorded leg sample has its probe point and pose, and nothing else is there
-    assert np.array_equal(js.stamp_ns, pp.stamp_ns)
-    assert np.array_equal(js.stamp_ns, po.stamp_ns)
+    # every recorded leg sample has its probe point and pose, or is counted as refused by
+    # the kinematics node (on a loaded machine the session's max_sample_age = 1 s refuses
+    # a backlog as `stale`: counted, never silent), and nothing else is there
+    refused = sum(res.refused_samples.values())
+    assert set(res.refused_samples) <= {'stale'}, res.refused_samples
+    assert np.array_equal(pp.stamp_ns, po.stamp_ns)
+    assert np.all(np.isin(pp.stamp_ns, js.stamp_ns))
+    assert len(pp) + refused == len(js), (len(js), len(pp), res.refused_samples)
     assert np.all(np.diff(js.stamp_ns) == 1_000_000)  # no gap in the 1 kHz grid

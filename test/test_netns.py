@@ -127,8 +127,14 @@ def test_driver_and_kinematics_in_two_namespaces(two_hosts, tmp_path) -> None:
     rx0 = _rx_bytes(ns['b'], dev['b'])
     procs = [sim, kin, rec]
     try:
-        # data arrives once discovery crossed the link; the recorder flushes every 0.5 s
-        wait_for(lambda: bag.exists() and bag.stat().st_size > 20_000, 60.0, None,
+        # data arrives once discovery crossed the link; the recorder flushes every 0.5 s:
+        # wait (bounded) until its growing file holds probe points, not just some bytes
+        def recorded_points() -> int:
+            try:
+                return len(read_probe_points(bag, recover=True)) if bag.exists() else 0
+            except Exception:  # noqa: BLE001 - a chunk being written: read again
+                return 0
+        wait_for(lambda: recorded_points() > 200, 90.0, None,
                  'probe points recorded in the second namespace')
         end = time.monotonic() + 2.0
         wait_for(lambda: time.monotonic() >= end, 10.0, None, 'two more seconds of data')
