@@ -182,7 +182,7 @@ def test_block_mode_driver_to_kinematics(ros_context, harness_factory) -> None:
     blocks = h.listen(PointCloud2, 'probe/points_block', depth=100)
     singles = h.listen(PoseWithCovarianceStamped, 'probe/pose')
     wait_for(lambda: len(blocks) >= 6 and len(singles) >= 5, 10.0, h.spin, "blocks")
-    drv.destroy_timer(drv._timer)
+    drv.stop()
     published = drv.diagnostics.count
     wait_for(lambda: kin.block_samples >= published and len(blocks) * 500 >= published, 5.0,
              h.spin, "drain")

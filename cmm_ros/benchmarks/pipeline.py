@@ -114,7 +114,7 @@ def run_inprocess(rate: float, block: int, duration: float, bag: Path,
         ex.add_node(src)
         t0 = time.monotonic()
         spin_for(ex, duration)
-        src.destroy_timer(src._timer)  # stop the driver, then drain
+        src.stop()  # stop the driver, then drain
         t_pub = time.monotonic() - t0
         published = src.diagnostics.count
         end = time.monotonic() + drain_timeout

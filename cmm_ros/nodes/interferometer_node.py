@@ -173,12 +173,27 @@ class InterferometerNode(Node):
         self.diagnostics = diag.Diagnostics(self, v['hardware_id'], self._status,
                                             configured_rate=self.rate_hz)
         period = (self.block_size or 1) / self.rate_hz
-        self._timer = self.create_timer(period, self._tick_block if self.block_size
+        self._timer: Any = self.create_timer(period, self._tick_block if self.block_size
                                         else self._tick)
         self.get_logger().info(
             f'publishing {"joint_states_block" if self.block_size else "joint_states"} at '
             f'{self.rate_hz:g} Hz; true geometry '
             f'{v["simulator.true_geometry"]} (seed {self.seed})')
+
+    def stop(self) -> None:
+        """Stop publishing (idempotent): the sample timer is destroyed, the node stays up.
+
+        Samples already published are still delivered; callers drain their executors
+        afterwards. Diagnostics and target handling keep running.
+        """
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+
+    @property
+    def stopped(self) -> bool:
+        """True once :meth:`stop` has been called."""
+        return self._timer is None
 
     @staticmethod
     def _target_guard(params: NodeParameters) -> WorkspaceGuard:

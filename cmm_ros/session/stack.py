@@ -1,0 +1,285 @@
+"""Bring nodes and executors up and down: :class:`Stack` and :func:`session_stack`.
+
+:class:`Stack` is a context manager around one isolated ``rclpy.Context``: on entry it
+initialises the context and creates the executor (rclpy's ``EventsExecutor``,
+``'events'``, or a ``SingleThreadedExecutor``, ``'single'``; any kind
+``nodes._executors.make_executor`` knows); :meth:`Stack.add` puts a node on it (or, with
+``side=True``, on a ``SingleThreadedExecutor`` spun in a second thread of this process,
+for nodes Jazzy's EventsExecutor cannot serve: subscriptions that take the message info,
+like the recorder's); on exit every node is removed and destroyed, the executors are
+shut down and the context is shut down, whatever happened inside.
+
+:func:`session_stack` builds the measurement stack of ``cmm session`` on a Stack: the
+interferometer driver, kinematics, workspace guard, viz (optional) and the recorder
+(optional, any ``extra_nodes_factory``). The benchmarks use :class:`Stack` directly.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..core.config import CmmConfig
+from ..core.geometry import Geometry
+from .plan import Target
+
+__all__ = ['Stack', 'SessionNodes', 'session_stack', 'recorder_factory',
+           'ExtraNodesFactory']
+
+ExtraNodesFactory = Callable[[Any, dict[str, Any]], Sequence[Any]]
+
+
+class _SideExecutor:
+    """A ``SingleThreadedExecutor`` spun in a daemon thread until :meth:`stop` (bounded)."""
+
+    def __init__(self, context: Any):
+        from rclpy.executors import SingleThreadedExecutor
+        self.executor = SingleThreadedExecutor(context=context)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='session_side_executor',
+                                        daemon=True)
+
+    def add_node(self, node: Any) -> None:
+        self.executor.add_node(node)
+
+    def start(self) -> None:
+        if not self._thread.is_alive():
+            self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set() and self.executor.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+
+class Stack:
+    """Nodes on executors in one isolated context; a context manager.
+
+    Parameters
+    ----------
+    executor : str
+        Kind of the main executor: ``'events'``, ``'single'`` (or ``'multi'``).
+    args : sequence of str, optional
+        Arguments of ``rclpy.init`` (e.g. ``['--ros-args', '--params-file', F]``).
+    network : bool
+        Apply the project's DDS network profile and security check before
+        ``rclpy.init`` (what every executable does; loopback-only unless
+        ``CMM_ROS_NETWORK=multi-host``).
+
+    Attributes
+    ----------
+    context : rclpy.Context
+    executor : rclpy executor
+        The main executor; spun by :meth:`spin_once` / :meth:`spin_until` in the caller's
+        thread.
+    nodes : list of Node
+        Every node added, in order.
+    """
+
+    def __init__(self, executor: str = 'events', args: Sequence[str] | None = None,
+                 network: bool = False):
+        self.kind = executor
+        self.args = list(args or [])
+        self.network = network
+        self.context: Any = None
+        self.executor: Any = None
+        self.nodes: list[Any] = []
+        self._side: _SideExecutor | None = None
+        self._side_nodes: list[Any] = []
+
+    def __enter__(self) -> Stack:
+        import rclpy
+
+        from ..nodes._executors import make_executor
+        if self.network:
+            from ..nodes._network import apply_network_profile
+            from ..nodes._security import check_security
+            apply_network_profile()
+            check_security()
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, args=self.args)
+        try:
+            self.executor = make_executor(self.kind, self.context)
+        except BaseException:
+            rclpy.try_shutdown(context=self.context)
+            raise
+        return self
+
+    def add(self, node: Any, side: bool = False) -> Any:
+        """Put ``node`` on the main executor, or on the side thread's (``side=True``).
+
+        The side thread starts with its first node. Returns ``node``.
+        """
+        if side:
+            if self._side is None:
+                self._side = _SideExecutor(self.context)
+            self._side.add_node(node)
+            self._side_nodes.append(node)
+            self._side.start()
+        else:
+            self.executor.add_node(node)
+        self.nodes.append(node)
+        return node
+
+    def create_node(self, name: str, **kwargs: Any) -> Any:
+        """A plain ``rclpy`` node in this context, added to the main executor."""
+        import rclpy
+        return self.add(rclpy.create_node(name, context=self.context, **kwargs))
+
+    def spin_once(self, timeout_sec: float = 0.005) -> None:
+        self.executor.spin_once(timeout_sec=timeout_sec)
+
+    def spin_until(self, cond: Callable[[], bool], limit: float,
+                   deadline: float = float('inf'), step: float = 0.005) -> bool:
+        """Spin until ``cond()`` (True) or ``limit`` s / the monotonic ``deadline`` (False)."""
+        end = min(time.monotonic() + limit, deadline)
+        while not cond():
+            if time.monotonic() > end:
+                return False
+            self.executor.spin_once(timeout_sec=step)
+        return True
+
+    def spin_for(self, seconds: float, step: float = 0.01) -> None:
+        """Spin for ``seconds`` (wall time)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=step)
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the side thread, remove and destroy every node, shut everything down."""
+        import rclpy
+        if self._side is not None:
+            self._side.stop()
+        for node in self.nodes:
+            if node in self._side_nodes and self._side is not None:
+                self._side.executor.remove_node(node)
+            elif self.executor is not None:
+                self.executor.remove_node(node)
+            node.destroy_node()
+        self.nodes = []
+        if self.executor is not None:
+            self.executor.shutdown()
+        if self._side is not None:
+            self._side.executor.shutdown()
+        if self.context is not None:
+            rclpy.try_shutdown(context=self.context)
+
+
+def recorder_factory(path: Path) -> ExtraNodesFactory | None:
+    """The session recorder as an ``extra_nodes_factory``, or None if not available yet.
+
+    Uses ``cmm_ros.nodes.recorder_node.SessionRecorder(path, session_config=..., context=...)``
+    (a Node subclass taking the output path, the session metadata and the context; it
+    closes the file in ``destroy_node``).
+    """
+    try:
+        from ..nodes import recorder_node
+    except ImportError:
+        return None
+    cls = getattr(recorder_node, 'SessionRecorder', None)
+    if cls is None:
+        return None
+
+    def make(context: Any, metadata: dict[str, Any]) -> list[Any]:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return [cls(path, session_config=metadata, context=context)]
+    return make
+
+
+@dataclass
+class SessionNodes:
+    """The nodes of the measurement stack (all added to one :class:`Stack`)."""
+
+    interferometer: Any
+    kinematics: Any
+    guard: Any
+    viz: Any = None
+    extra: list[Any] = field(default_factory=list)
+
+
+def _parameters(config: CmmConfig, seed: int, rate_hz: float, max_speed: float,
+                noise_sigma: float, sigma_max: float,
+                true_geometry: Geometry | None) -> tuple[list[Any], list[Any], list[Any]]:
+    """(shared, interferometer, guard) parameter overrides."""
+    from rclpy.parameter import Parameter
+    shared = [Parameter(k, value=v) for k, v in config.to_parameters().items()]
+    sim = shared + [Parameter('rate_hz', value=float(rate_hz)),
+                    Parameter('simulator.seed', value=int(seed)),
+                    Parameter('simulator.max_speed', value=float(max_speed)),
+                    Parameter('simulator.noise_sigma', value=float(noise_sigma)),
+                    Parameter('simulator.initial_position', value=[0.0, 0.0, 0.4])]
+    if true_geometry is not None:
+        sim += [Parameter('simulator.true_geometry', value='explicit')]
+        sim += [Parameter(f'simulator.true.{k}', value=v)
+                for k, v in true_geometry.to_dict().items()]
+    guard = shared + [Parameter('guard.sigma_max', value=float(sigma_max))]
+    return shared, sim, guard
+
+
+def session_metadata(config: CmmConfig, true_geometry: Geometry, seed: int, rate_hz: float,
+                     plan: Sequence[Target]) -> dict[str, Any]:
+    """The ``cmm_ros.session`` record handed to the extra nodes (the recorder)."""
+    return {
+        'nominal': config.to_parameters(),
+        'true_geometry': true_geometry.to_dict(),
+        'simulator_seed': int(seed), 'rate_hz': float(rate_hz),
+        'plan': [{'name': t.name, 'point': list(t.point), 'dwell': t.dwell} for t in plan],
+    }
+
+
+@contextmanager
+def session_stack(config: CmmConfig, plan: Sequence[Target] = (), *, seed: int = 0,
+                  rate_hz: float = 200.0, max_speed: float = 0.05,
+                  sigma_max: float = 1e-6, noise_sigma: float = 1e-9,
+                  executor: str = 'events', true_geometry: Geometry | None = None,
+                  viz: bool = True,
+                  extra_nodes_factory: ExtraNodesFactory | None = None,
+                  ) -> Iterator[tuple[Stack, SessionNodes]]:
+    """The measurement stack, up for the ``with`` block: ``(stack, nodes)``.
+
+    The interferometer (simulated driver, ``seed``, ``rate_hz``, ``max_speed``,
+    ``noise_sigma``, ``true_geometry`` as in :func:`cmm_ros.session.run_session`),
+    kinematics (a live session: samples further than 1 s from the clock are refused as
+    stale), the guard (``sigma_max``), viz (if ``viz``) on the main executor; the nodes
+    of ``extra_nodes_factory(context, metadata)`` (the recorder) on the side thread with
+    ``executor='events'`` (Jazzy's EventsExecutor raises ``SystemError`` on
+    subscription callbacks that take the message info), else on the main executor.
+    """
+    from rclpy.parameter import Parameter
+
+    from ..nodes.interferometer_node import InterferometerNode
+    from ..nodes.kinematics_node import KinematicsNode
+    from ..nodes.workspace_guard_node import WorkspaceGuardNode
+
+    if executor not in ('events', 'single'):
+        raise ValueError(f"executor must be 'events' or 'single', got {executor!r}")
+    shared, sim, guard = _parameters(config, seed, rate_hz, max_speed, noise_sigma,
+                                     sigma_max, true_geometry)
+    with Stack(executor, network=True) as stack:
+        ctx = stack.context
+        nodes = SessionNodes(
+            stack.add(InterferometerNode(context=ctx, parameter_overrides=sim)),
+            stack.add(KinematicsNode(context=ctx, parameter_overrides=[
+                *shared, Parameter('max_sample_age', value=1.0)])),
+            stack.add(WorkspaceGuardNode(context=ctx, parameter_overrides=guard)))
+        if viz:  # markers of the machine and the covariance ellipsoid (nodes.viz_node)
+            from ..nodes.viz_node import VizNode
+            nodes.viz = stack.add(VizNode(context=ctx, parameter_overrides=shared))
+        if extra_nodes_factory is not None:
+            meta = session_metadata(config, nodes.interferometer.true_geometry, seed,
+                                    rate_hz, plan)
+            for node in extra_nodes_factory(ctx, meta):
+                nodes.extra.append(stack.add(node, side=executor == 'events'))
+        yield stack, nodes
