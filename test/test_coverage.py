@@ -306,10 +306,10 @@ def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
     the context's arguments, one context per seed): >= 93 % of the true errors in the
     published region, pooled over 20 seeds x 15 envelope points, in cmm_frame."""
     from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: F401
-    from rclpy.executors import SingleThreadedExecutor
 
     from cmm_ros.cli.calibrate import write_calibration
     from cmm_ros.nodes.kinematics_node import KinematicsNode
+    from cmm_ros.session.stack import Stack
     inside, n = 0, 0
     fits = []
     for seed in range(20):
@@ -317,31 +317,16 @@ def test_node_after_calibration_covers_over_20_seeds(tmp_path: Path) -> None:
         fits.append((true, res))
         f = tmp_path / f'cal{seed}.yaml'
         write_calibration(res, LIVE, f, {})
-        ctx = rclpy.Context()
-        rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(f)])
-        try:
-            kin = KinematicsNode(context=ctx)
-            probe_node = rclpy.create_node('cov_probe', context=ctx)
-            ex = SingleThreadedExecutor(context=ctx)
-            ex.add_node(kin)
-            ex.add_node(probe_node)
-            try:
-                assert kin.frame_id == 'cmm_frame'
-                np.testing.assert_allclose(
-                    kin.model.param_cov,
-                    total_parameter_covariance(res.covariance_canonical, kin.noise_sigma),
-                    rtol=1e-12, atol=1e-30)
-                pts, cov = _through_node(
-                    (probe_node, lambda ex=ex: ex.spin_once(timeout_sec=0.02)),
-                    inverse(POINTS, true))
-            finally:
-                ex.remove_node(kin)
-                ex.remove_node(probe_node)
-                kin.destroy_node()
-                probe_node.destroy_node()
-                ex.shutdown()
-        finally:
-            rclpy.try_shutdown(context=ctx)
+        with Stack('single', args=['--ros-args', '--params-file', str(f)]) as stack:
+            kin = stack.add(KinematicsNode(context=stack.context))
+            probe_node = stack.create_node('cov_probe')
+            assert kin.frame_id == 'cmm_frame'
+            np.testing.assert_allclose(
+                kin.model.param_cov,
+                total_parameter_covariance(res.covariance_canonical, kin.noise_sigma),
+                rtol=1e-12, atol=1e-30)
+            pts, cov = _through_node((probe_node, lambda: stack.spin_once(0.02)),
+                                     inverse(POINTS, true))
         d2 = mahalanobis2(pts - POINTS, cov)
         assert np.all(np.isfinite(d2))
         inside += int(np.sum(d2 <= K95_3D ** 2))

@@ -85,33 +85,25 @@ def _count_bag(path: Path) -> dict[str, dict[str, int]]:
 
 def run_inprocess(rate: float, block: int, duration: float, bag: Path,
                   compression: str = 'zstd', drain_timeout: float = 20.0) -> dict[str, Any]:
-    import rclpy
     from rclpy.parameter import Parameter
 
     from ..nodes.interferometer_node import InterferometerNode
     from ..nodes.kinematics_node import KinematicsNode
     from ..nodes.recorder_node import SessionRecorder
+    from ..session.stack import Stack
 
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, args=[])
-    nodes: list[Any] = []
     # few messages per second in block mode: the executor's per-callback cost does not
     # matter; the EventsExecutor fails on the recorder's raw subscriptions (SystemError)
-    ex = make_executor('single', ctx)
-    try:
-        rec = SessionRecorder(bag, {t: 'sensor_msgs/msg/PointCloud2' for t in TOPICS},
-                              context=ctx, depth=1000, compression=compression)
-        kin = KinematicsNode(context=ctx, parameter_overrides=[
-            *kin_overrides(), Parameter('block.enabled', value=True)])
-        nodes = [rec, kin]
-        for n in nodes:
-            ex.add_node(n)
+    with Stack('single') as stack:
+        ctx, ex = stack.context, stack.executor
+        rec = stack.add(SessionRecorder(bag, {t: 'sensor_msgs/msg/PointCloud2' for t in TOPICS},
+                                        context=ctx, depth=1000, compression=compression))
+        kin = stack.add(KinematicsNode(context=ctx, parameter_overrides=[
+            *kin_overrides(), Parameter('block.enabled', value=True)]))
         spin_for(ex, 0.3)
-        src = InterferometerNode(context=ctx, parameter_overrides=[
+        src = stack.add(InterferometerNode(context=ctx, parameter_overrides=[
             Parameter('rate_hz', value=float(rate)), Parameter('block.size', value=block),
-            Parameter('simulator.true_geometry', value='nominal')])
-        nodes.append(src)
-        ex.add_node(src)
+            Parameter('simulator.true_geometry', value='nominal')]))
         t0 = time.monotonic()
         spin_for(ex, duration)
         src.stop()  # stop the driver, then drain
@@ -130,11 +122,6 @@ def run_inprocess(rate: float, block: int, duration: float, bag: Path,
                 'recorded_samples': {t: counts.get(t, 0) * block for t in TOPICS},
                 'publish_seconds': t_pub, 'total_seconds': t_all,
                 'skipped': src.samples_skipped}
-    finally:
-        ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=ctx)
 
 
 def run_multiprocess(rate: float, block: int, duration: float, bag: Path,

@@ -34,7 +34,6 @@ from ._ros import (
     kin_ros_args,
     machine_info,
     make_echo_node,
-    make_executor,
     spin_for,
 )
 from ._ros import median as _median
@@ -76,42 +75,30 @@ def _params(rate: float) -> list[Any]:
 def run_inprocess(executor_kind: str, chain: str, rate: float, duration: float,
                   warmup: float = 0.5) -> dict[str, float]:
     """One in-process run; returns the sink's figures."""
-    import rclpy
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from sensor_msgs.msg import JointState
 
     from ..nodes.interferometer_node import InterferometerNode
     from ..nodes.kinematics_node import KinematicsNode
+    from ..session.stack import Stack
 
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, args=[])
-    nodes: list[Any] = []
-    ex = None
-    try:
-        src = InterferometerNode(context=ctx, parameter_overrides=_params(rate))
+    if executor_kind not in EXECUTORS:
+        raise ValueError(f'executor must be one of {EXECUTORS}, got {executor_kind!r}')
+    with Stack(executor_kind, num_threads=2 if executor_kind == 'multi' else None) as stack:
+        ctx = stack.context
+        stack.add(InterferometerNode(context=ctx, parameter_overrides=_params(rate)))
         if chain == 'echo':
-            mid = make_echo_node(ctx, JointState, 'joint_states', ['echo/a', 'echo/b'])
+            stack.add(make_echo_node(ctx, JointState, 'joint_states', ['echo/a', 'echo/b']))
             topic, mtype = 'echo/a', JointState
         else:
-            mid = KinematicsNode(context=ctx, parameter_overrides=kin_overrides())
+            stack.add(KinematicsNode(context=ctx, parameter_overrides=kin_overrides()))
             topic, mtype = 'probe/pose', PoseWithCovarianceStamped
-        sink_node = rclpy.create_node('bench_sink', context=ctx)
-        sink = StampSink(sink_node, mtype, topic, rate)
-        nodes = [src, mid, sink_node]
-        ex = make_executor(executor_kind, ctx)
-        for n in nodes:
-            ex.add_node(n)
-        spin_for(ex, warmup)
+        sink = StampSink(stack.create_node('bench_sink'), mtype, topic, rate)
+        spin_for(stack.executor, warmup)
         sink.recording = True
-        spin_for(ex, duration)
+        spin_for(stack.executor, duration)
         sink.recording = False
         return sink.figures()
-    finally:
-        if ex is not None:
-            ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
-        rclpy.try_shutdown(context=ctx)
 
 
 def run_multiprocess(chain: str, rate: float, duration: float,

@@ -70,6 +70,8 @@ class Stack:
         Kind of the main executor: ``'events'``, ``'single'`` (or ``'multi'``).
     args : sequence of str, optional
         Arguments of ``rclpy.init`` (e.g. ``['--ros-args', '--params-file', F]``).
+    num_threads : int, optional
+        Threads of a ``'multi'`` executor (rclpy's default when None).
     network : bool
         Apply the project's DDS network profile and security check before
         ``rclpy.init`` (what every executable does; loopback-only unless
@@ -86,8 +88,9 @@ class Stack:
     """
 
     def __init__(self, executor: str = 'events', args: Sequence[str] | None = None,
-                 network: bool = False):
+                 num_threads: int | None = None, network: bool = False):
         self.kind = executor
+        self.num_threads = num_threads
         self.args = list(args or [])
         self.network = network
         self.context: Any = None
@@ -108,7 +111,7 @@ class Stack:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, args=self.args)
         try:
-            self.executor = make_executor(self.kind, self.context)
+            self.executor = make_executor(self.kind, self.context, self.num_threads)
         except BaseException:
             rclpy.try_shutdown(context=self.context)
             raise
