@@ -65,52 +65,22 @@ def _fmt(r: Any) -> tuple[str, ...]:
             f'{np.linalg.norm(e):.3f}', f'{r.mahalanobis:.2f}', 'in' if r.inside95 else 'OUT')
 
 
-def _demo(args: argparse.Namespace) -> int:
-    from ..core.acceptance import run_length_test
-    from ..core.artifact import ArtifactError, load_artifact, make_plan, standard_plate_poses
-    from ..core.calibration import (
-        STREAM_ACCEPTANCE,
-        CalibrationError,
-        identify,
-        virtual_machine,
-        virtual_setup,
-    )
-    from ..core.config import load_config
-    from ..core.simulator import PICOMETRE
-    from ..session import Target, default_plan, plot_session, run_session, summary_text
-    from ._common import table
-    from .calibrate import probing_data_from_bag, write_calibration
-
+def _check_args(args: argparse.Namespace) -> None:
     if args.seed < 0:
         raise CliError(f'--seed must be >= 0, got {args.seed}')
     for name in ('dwell', 'cal_dwell', 'cal_speed'):
         v = getattr(args, name)
         if not (np.isfinite(v) and 0 < v <= 60):
             raise CliError(f'--{name.replace("_", "-")} must be in (0, 60], got {v!r}')
-    cfg = config_from_args(args, live=True)
-    try:
-        art = load_artifact(args.artifact)
-    except ArtifactError as exc:
-        raise CliError(str(exc)) from exc
-    out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    log = (lambda s: None) if args.json else print
-    t_start = time.monotonic()
+
+
+def _calibration_session(args: argparse.Namespace, cfg: Any, art: Any, true: Any,
+                         cal_bag: Path, log: Any) -> tuple[Any, list[Any], Any, int]:
+    """Step 2: the ball plate probed on the machine: (plan, targets, session, probed)."""
+    from ..core.artifact import make_plan, standard_plate_poses
+    from ..core.calibration import virtual_setup
+    from ..session import Target, run_session
     seed = args.seed
-    true = virtual_machine(cfg.geometry, cfg.tolerances, seed)
-    log(f'virtual machine: seed {seed}, every deviation uniform within +-eps around the '
-        f'{cfg.geometry.name} nominal (as interferometer_node and cmm calibrate --simulate '
-        f'--seed {seed} draw it); passed explicitly to every session below')
-
-    # 1. scripted session, the live configuration
-    log('\n== 1/4 scripted session, nominal parameters ==')
-    before = run_session(default_plan(args.dwell), cfg, seed=seed, rate_hz=1000.0,
-                         sigma_max=1.75e-6, time_limit=40.0, record=out / 'session.mcap',
-                         log=log, true_geometry=true)
-    plot_session(before, out / 'session.png')
-
-    # 2. ball-plate calibration session on the same machine
-    log('\n== 2/4 ball-plate calibration session (same machine) ==')
     poses, centres = virtual_setup(art, standard_plate_poses(), seed)
     plan = make_plan(art, poses, dwell=args.cal_dwell, true_centres=centres,
                      name=f'{art.name}_5_placements_seed{seed}')
@@ -118,7 +88,6 @@ def _demo(args: argparse.Namespace) -> int:
                       float(d), 'accepted')
                for p, d, k, j in zip(plan.points, plan.dwell, plan.pose_index,
                                      plan.sphere_index, strict=True)]
-    cal_bag = out / 'calibration.mcap'
     cal_log = [0]
 
     def quiet(s: str) -> None:  # one line per placement, not per sphere
@@ -132,34 +101,44 @@ def _demo(args: argparse.Namespace) -> int:
                       true_geometry=true)
     n_ok = sum(r.accepted and len(r.points) > 0 for r in cal.results)
     log(f'    {n_ok} of {len(targets)} spheres probed, {cal.wall_time:.1f} s')
+    return plan, targets, cal, n_ok
 
-    # 3. cmm calibrate of the recording
-    log('\n== 3/4 cmm calibrate (MAP with the tolerance prior) ==')
+
+def _calibrate(cal_bag: Path, plan: Any, art: Any, cfg: Any, true: Any, seed: int,
+               cal_file: Path, log: Any) -> Any:
+    """Step 3: ``cmm calibrate`` of the recording; the calibrated configuration."""
+    from ..core.calibration import CalibrationError, identify
+    from ..core.config import load_config
+    from .calibrate import probing_data_from_bag, write_calibration
     data = probing_data_from_bag(cal_bag, plan)
     try:
         result = identify(data, art, cfg.geometry, prior=cfg.parameter_covariance)
     except CalibrationError as exc:
         raise CliError(str(exc)) from exc
-    cal_file = out / 'calibrated.yaml'
     write_calibration(result, cfg, cal_file,
                       {'bag': {'path': str(cal_bag)},
                        'simulator': {'seed': seed, 'true_geometry': true.to_dict()}})
     log(f'    {result.n_targets} spheres, residual RMS {result.residual_rms * 1e9:.1f} nm '
         f'(predicted {result.predicted_residual_rms * 1e9:.1f} nm); wrote {cal_file}')
-    cal_cfg = load_config(cal_file)
+    return load_config(cal_file)
 
-    # 4. verification session with the calibrated parameters, same machine
-    log('\n== 4/4 verification session, calibrated parameters, same machine ==')
-    after = run_session(_verification_plan(args.dwell), cal_cfg, seed=seed, rate_hz=1000.0,
-                        sigma_max=1.75e-6, time_limit=40.0, log=log, true_geometry=true)
-    plot_session(after, out / 'verification.png')
 
-    # E0 of both configurations on the machine (virtual ISO 10360-2-style length test)
+def _length_tests(cfg: Any, cal_cfg: Any, true: Any, seed: int) -> dict[str, Any]:
+    """E0 of both configurations on the machine (virtual ISO 10360-2-style length test)."""
+    from ..core.acceptance import run_length_test
+    from ..core.calibration import STREAM_ACCEPTANCE
+    from ..core.simulator import PICOMETRE
     e0 = {}
     for label, geom in (('nominal', cfg.geometry), ('calibrated', cal_cfg.geometry)):
         e0[label] = run_length_test(geom, true, np.random.default_rng([seed, STREAM_ACCEPTANCE]),
                                     samples=100, noise_sigma=1e-9, quantum=PICOMETRE)
+    return e0
 
+
+def _comparison_lines(before: Any, after: Any, cfg: Any, cal_cfg: Any, seed: int,
+                      e0: dict[str, Any]) -> list[str]:
+    """The before / after table, its medians and the length tests."""
+    from ._common import table
     rows = []
     for rb, ra in zip(before.results, after.results, strict=True):
         x, y, z = (v * 1e3 for v in rb.target.point)
@@ -199,6 +178,55 @@ def _demo(args: argparse.Namespace) -> int:
                      f'{r.ratio:.3f} of MPE: {"PASS" if r.passed else "FAIL"}')
     lines.append('  (E0 compares lengths; a common translation of all points is invisible to '
                  'it, the position errors above are not)')
+    return lines
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from ..core.artifact import ArtifactError, load_artifact
+    from ..core.calibration import virtual_machine
+    from ..session import default_plan, plot_session, run_session, summary_text
+
+    _check_args(args)
+    cfg = config_from_args(args, live=True)
+    try:
+        art = load_artifact(args.artifact)
+    except ArtifactError as exc:
+        raise CliError(str(exc)) from exc
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log = (lambda s: None) if args.json else print
+    t_start = time.monotonic()
+    seed = args.seed
+    true = virtual_machine(cfg.geometry, cfg.tolerances, seed)
+    log(f'virtual machine: seed {seed}, every deviation uniform within +-eps around the '
+        f'{cfg.geometry.name} nominal (as interferometer_node and cmm calibrate --simulate '
+        f'--seed {seed} draw it); passed explicitly to every session below')
+
+    # 1. scripted session, the live configuration
+    log('\n== 1/4 scripted session, nominal parameters ==')
+    before = run_session(default_plan(args.dwell), cfg, seed=seed, rate_hz=1000.0,
+                         sigma_max=1.75e-6, time_limit=40.0, record=out / 'session.mcap',
+                         log=log, true_geometry=true)
+    plot_session(before, out / 'session.png')
+
+    # 2. ball-plate calibration session on the same machine
+    log('\n== 2/4 ball-plate calibration session (same machine) ==')
+    cal_bag = out / 'calibration.mcap'
+    plan, targets, _, n_ok = _calibration_session(args, cfg, art, true, cal_bag, log)
+
+    # 3. cmm calibrate of the recording
+    log('\n== 3/4 cmm calibrate (MAP with the tolerance prior) ==')
+    cal_file = out / 'calibrated.yaml'
+    cal_cfg = _calibrate(cal_bag, plan, art, cfg, true, seed, cal_file, log)
+
+    # 4. verification session with the calibrated parameters, same machine
+    log('\n== 4/4 verification session, calibrated parameters, same machine ==')
+    after = run_session(_verification_plan(args.dwell), cal_cfg, seed=seed, rate_hz=1000.0,
+                        sigma_max=1.75e-6, time_limit=40.0, log=log, true_geometry=true)
+    plot_session(after, out / 'verification.png')
+
+    e0 = _length_tests(cfg, cal_cfg, true, seed)
+    lines = _comparison_lines(before, after, cfg, cal_cfg, seed, e0)
     lines.append(f'files: {out / "session.mcap"}, {cal_bag}, {cal_file}, '
                  f'{out / "session.png"}, {out / "verification.png"}; total '
                  f'{time.monotonic() - t_start:.1f} s')
