@@ -202,15 +202,19 @@ class SessionDriver(Node):
         return res
 
 
+STARTUP_S = 30.0  # bound on the stack's first probe/pose, s
+
+
 def _run_plan(stack: Stack, driver: SessionDriver, deadline: float,
               log: Callable[[str], None], **waits: float) -> tuple[list[TargetResult], bool]:
     """Every target of the driver's plan, bounded by ``deadline``: (results, timed_out)."""
     def spin_until(cond: Callable[[], bool], limit: float) -> bool:
         return stack.spin_until(cond, limit, deadline)
 
-    # wait until the pipeline delivers measurements
-    if not spin_until(lambda: len(driver.poses) > 0, 10.0):
-        raise RuntimeError('no probe/pose within 10 s: the stack did not come up')
+    # wait until the pipeline delivers measurements (bounded; generous: on an overloaded
+    # machine the first second of samples can be refused as stale, counted)
+    if not spin_until(lambda: len(driver.poses) > 0, STARTUP_S):
+        raise RuntimeError(f'no probe/pose within {STARTUP_S:g} s: the stack did not come up')
     results: list[TargetResult] = []
     timed_out = False
     for i in range(len(driver.plan)):
