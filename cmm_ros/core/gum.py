@@ -283,6 +283,65 @@ def _check_below_frame(y: FloatArray) -> None:
                        'the root z > 0')
 
 
+def _adaptive_arguments(p: float, ndig: int, tolerance_scale: float, max_trials: Any,
+                        interval: str, chunk_batches: Any) -> tuple[float, int, int, list[int]]:
+    """Validated (p, ndig, batch size M, stop-rule rows) of :func:`adaptive_monte_carlo`."""
+    pv = _check_p(p)
+    nd = _check_ndig(ndig)
+    if not (isinstance(tolerance_scale, (int, float)) and 0.0 < tolerance_scale <= 1.0):
+        raise GumError(f'tolerance_scale must be in (0, 1], got {tolerance_scale!r}')
+    m = batch_size(pv)
+    if isinstance(max_trials, bool) or not isinstance(max_trials, (int, np.integer)) \
+            or max_trials < 2 * m:
+        raise GumError(f'max_trials must be an integer >= 2 batches of {m} = {2 * m}, '
+                       f'got {max_trials!r}')
+    if interval not in _STOP_ROWS:
+        raise GumError(f"interval must be 'symmetric', 'shortest' or 'both', got {interval!r}")
+    if not isinstance(chunk_batches, int) or chunk_batches < 1:
+        raise GumError(f'chunk_batches must be a positive integer, got {chunk_batches!r}')
+    return pv, nd, m, list(_STOP_ROWS[interval])
+
+
+def _stop_rule(allstats: FloatArray, h: int, nb: int, m: int, nd: int, rows: list[int],
+               tolerance_scale: float, delta: FloatArray
+               ) -> tuple[bool, int, dict[str, FloatArray], FloatArray]:
+    """JCGM 101 7.9.4 checked after each of the ``nb`` new batches (``h`` done before).
+
+    ``allstats`` : (H, 6, 3) per-batch statistics. Returns (converged, batches used,
+    stability 2 s per watched statistic, delta of u(y)).
+    """
+    for hh in range(h + 1, h + nb + 1):
+        if hh < 2:
+            continue
+        st = allstats[:hh]
+        means = st[:, 0]  # (hh, 3)
+        # u(y) from all hh M values: pooled within-batch plus between-batch variance
+        grand = means.mean(axis=0)
+        ss = (m - 1) * (st[:, 1] ** 2).sum(axis=0) + m * ((means - grand) ** 2).sum(axis=0)
+        u_all = np.sqrt(ss / (hh * m - 1))
+        delta = numerical_tolerance(u_all, nd)
+        s = st.std(axis=0, ddof=1) / math.sqrt(hh)  # (6, 3)
+        if (2.0 * s[rows] <= tolerance_scale * delta).all():
+            return True, hh, {_STAT_KEYS[i]: 2.0 * s[i] for i in rows}, delta
+    h += nb
+    st = allstats[:h]
+    return False, h, {_STAT_KEYS[i]: 2.0 * st[:, i].std(axis=0, ddof=1) / math.sqrt(h)
+                      for i in rows}, delta
+
+
+def _deviation_intervals(dev: FloatArray, y0: FloatArray, pv: float
+                         ) -> tuple[FloatArray, FloatArray]:
+    """Symmetric and shortest coverage intervals (2, 3), m, of y0 + ``dev`` (N, 3)."""
+    sym = np.empty((2, 3))
+    sho = np.empty((2, 3))
+    for j in range(3):  # one sorted column at a time bounds the memory
+        col = np.sort(dev[:, j]).astype(np.float64)[:, None]
+        sj, hj = coverage_intervals(col, pv, presorted=True)
+        sym[:, j] = y0[j] + sj[:, 0]
+        sho[:, j] = y0[j] + hj[:, 0]
+    return sym, sho
+
+
 def adaptive_monte_carlo(point: Any, config: CmmConfig, *, p: float = 0.95, ndig: int = 2,
                          distribution: InputDistribution | None = None,
                          correlation: Any | None = None,
@@ -332,20 +391,8 @@ def adaptive_monte_carlo(point: Any, config: CmmConfig, *, p: float = 0.95, ndig
     -------
     AdaptiveResult
     """
-    pv = _check_p(p)
-    nd = _check_ndig(ndig)
-    if not (isinstance(tolerance_scale, (int, float)) and 0.0 < tolerance_scale <= 1.0):
-        raise GumError(f'tolerance_scale must be in (0, 1], got {tolerance_scale!r}')
-    m = batch_size(pv)
-    if isinstance(max_trials, bool) or not isinstance(max_trials, (int, np.integer)) \
-            or max_trials < 2 * m:
-        raise GumError(f'max_trials must be an integer >= 2 batches of {m} = {2 * m}, '
-                       f'got {max_trials!r}')
-    if interval not in _STOP_ROWS:
-        raise GumError(f"interval must be 'symmetric', 'shortest' or 'both', got {interval!r}")
-    rows = list(_STOP_ROWS[interval])
-    if not isinstance(chunk_batches, int) or chunk_batches < 1:
-        raise GumError(f'chunk_batches must be a positive integer, got {chunk_batches!r}')
+    pv, nd, m, rows = _adaptive_arguments(p, ndig, tolerance_scale, max_trials, interval,
+                                          chunk_batches)
     y0, nominal = _nominal_inputs(point, config)
     model = inputs if inputs is not None else input_model(
         config, nominal, distribution=distribution, correlation=correlation)
@@ -372,27 +419,8 @@ def adaptive_monte_carlo(point: Any, config: CmmConfig, *, p: float = 0.95, ndig
         chunks.append((out - y0).astype(np.float32))
         stats_rows.append(_batch_statistics(out, pv))
         allstats = np.concatenate(stats_rows, axis=0)  # (H, 6, 3)
-        for hh in range(h + 1, h + nb + 1):
-            if hh < 2:
-                continue
-            st = allstats[:hh]
-            means = st[:, 0]  # (hh, 3)
-            # u(y) from all hh M values: pooled within-batch plus between-batch variance
-            grand = means.mean(axis=0)
-            ss = (m - 1) * (st[:, 1] ** 2).sum(axis=0) + m * ((means - grand) ** 2).sum(axis=0)
-            u_all = np.sqrt(ss / (hh * m - 1))
-            delta = numerical_tolerance(u_all, nd)
-            s = st.std(axis=0, ddof=1) / math.sqrt(hh)  # (6, 3)
-            if (2.0 * s[rows] <= tolerance_scale * delta).all():
-                converged = True
-                h = hh
-                stability = {_STAT_KEYS[i]: 2.0 * s[i] for i in rows}
-                break
-        else:
-            h += nb
-            st = allstats[:h]
-            stability = {_STAT_KEYS[i]: 2.0 * st[:, i].std(axis=0, ddof=1) / math.sqrt(h)
-                         for i in rows}
+        converged, h, stability, delta = _stop_rule(allstats, h, nb, m, nd, rows,
+                                                    tolerance_scale, delta)
     dev = np.concatenate(chunks, axis=0)[:h].reshape(h * m, 3)
     del chunks
     dmean = dev.mean(axis=0, dtype=np.float64)
@@ -400,13 +428,7 @@ def adaptive_monte_carlo(point: Any, config: CmmConfig, *, p: float = 0.95, ndig
     mean = y0 + dmean
     u = np.sqrt(np.diag(covm))
     delta = numerical_tolerance(u, nd)
-    sym = np.empty((2, 3))
-    sho = np.empty((2, 3))
-    for j in range(3):  # one sorted column at a time bounds the memory
-        col = np.sort(dev[:, j]).astype(np.float64)[:, None]
-        sj, hj = coverage_intervals(col, pv, presorted=True)
-        sym[:, j] = y0[j] + sj[:, 0]
-        sho[:, j] = y0[j] + hj[:, 0]
+    sym, sho = _deviation_intervals(dev, y0, pv)
     if converged:
         message = (f'converged after {h} batches of {m} = {h * m} trials '
                    f'(ndig = {nd}, tolerance {tolerance_scale:g} delta)')
