@@ -36,12 +36,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy cmm_ros/core
+	$(BIN)/mypy cmm_ros
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy cmm_ros/core
+	$(BIN)/mypy cmm_ros
 
 bench: $(STAMP)
 	$(BIN)/cmm bench

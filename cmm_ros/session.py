@@ -477,7 +477,9 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
             first = t_arrive + int(settle * 1e9)
             last = first + int(target.dwell * 1e9)
             # until a sample stamped after the window has come through the pipeline
-            spin_until(lambda last=last: poses[-1][0] > last, settle + target.dwell + 2.0)
+            def past_window(last: int = last) -> bool:
+                return bool(poses[-1][0] > last)
+            spin_until(past_window, settle + target.dwell + 2.0)
             window = [(p, c) for s, p, c in poses if first <= s <= last]
             pts = np.array([p for p, _ in window]).reshape(-1, 3)
             cov = (np.mean([c for _, c in window], axis=0) if window

@@ -44,7 +44,7 @@ def start_server(host: str = '127.0.0.1', port: int = 8765, listener: Any = None
 def _listener_base() -> type:
     try:
         import foxglove
-        return foxglove.ServerListener  # type: ignore[no-any-return]
+        return foxglove.ServerListener
     except ImportError:  # pragma: no cover
         return object
 

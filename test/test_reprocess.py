@@ -16,7 +16,7 @@ from cmm_ros.bag.writer import BagWriter
 from cmm_ros.cli import main as cmm
 from cmm_ros.core.config import CmmConfig, ConfigError
 from cmm_ros.core.geometry import preset
-from cmm_ros.core.kinematics import forward
+from cmm_ros.core.kinematics import forward, inverse
 
 
 @pytest.fixture
@@ -132,3 +132,48 @@ def test_recompute_adds_the_nodes_random_part():
     np.testing.assert_allclose(with_noise.covariance - without.covariance,
                                random_covariance(without.point, cfg.geometry, 3e-9),
                                rtol=1e-6, atol=1e-15 * np.abs(without.covariance).max())
+
+
+def test_offline_refuses_exactly_what_the_node_refuses(ros_context) -> None:
+    """``recompute`` (offline) and the kinematics node's per-message path give the same
+    status and the same point for samples at the edges of the accepted leg range."""
+    pytest.importorskip('rclpy')
+    from cmm_ros.core.errormodel import STATUS_NAMES
+    from cmm_ros.core.task import total_parameter_covariance
+    from cmm_ros.nodes._messages import joint_state
+    from cmm_ros.nodes.kinematics_node import KinematicsNode
+
+    node = KinematicsNode(context=ros_context)
+    try:
+        cfg = CmmConfig(convention='rectangular')  # the nodes' default
+        g = cfg.geometry
+        margin = float(node.params.values['range_margin'])
+        np.testing.assert_array_equal(
+            node.model.param_cov,
+            total_parameter_covariance(cfg.parameter_covariance, node.noise_sigma))
+        assert node.model.geometry == g and margin > 0
+        off = np.asarray(g.leg_offset)
+        good = inverse(np.array([0.01, -0.02, 0.40]), g)
+        rows = [good]
+        for phys in (g.l_max + 0.5 * margin, g.l_max + 2 * margin,
+                     g.l_min - 0.5 * margin, g.l_min - 2 * margin):
+            r = good.copy()
+            r[1] = phys - off[1]
+            rows.append(r)
+        rows.append(np.array([np.nan, good[1], good[2]]))
+        legs = np.array(rows)
+        stamps = 1_000_000_000 + np.arange(len(rows), dtype=np.int64) * 1_000_000
+        offline = recompute(stamps, legs, cfg, node.noise_sigma, margin)
+        online = [node._solve(joint_state(int(s), row, [0, 0, 0]))
+                  for s, row in zip(stamps, legs, strict=True)]
+        names = [STATUS_NAMES[o[0]] for o in online]
+        assert names[2] == 'out_of_range' and names[4] == 'out_of_range'
+        assert names[-1] == 'non_finite'
+        assert [STATUS_NAMES[s] for s in offline.status] == names
+        for i, o in enumerate(online):
+            if o[0] == 0:
+                np.testing.assert_allclose(offline.point[i], o[1], rtol=0, atol=1e-15)
+            else:
+                assert not offline.valid[i] and np.isnan(offline.point[i]).all()
+    finally:
+        node.destroy_node()

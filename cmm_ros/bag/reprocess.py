@@ -1,8 +1,9 @@
 """Offline reprocessing: probe points and covariances recomputed from recorded legs.
 
 Pure numpy (no ROS graph): the recorded ``joint_states`` leg readings go through the
-same core functions the kinematics node uses (``forward_masked`` with the
-configuration's geometry, ``output_covariance`` with its parameter covariance), then
+same :class:`~cmm_ros.core.errormodel.KinematicsModel` the kinematics node uses (its
+geometry, parameter covariance plus reading noise, and range margin: a sample the node
+refuses is refused here with the same status), then
 the result is compared, sample by sample (matched on the header stamp), with the
 recorded ``probe/point``. With the recording's own configuration the difference is
 zero up to floating-point rounding; with another configuration (e.g. a calibrated
@@ -22,9 +23,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..core.config import CmmConfig, ConfigError, config_from_parameters
-from ..core.errormodel import jacobian, output_covariance
+from ..core.errormodel import DEFAULT_RANGE_MARGIN, KinematicsModel, jacobian
 from ..core.geometry import PARAMETER_NAMES, Geometry
-from ..core.kinematics import forward_masked
 from ..core.task import total_parameter_covariance
 from . import _cdr
 
@@ -45,7 +45,9 @@ class Reprocessed:
     legs : (N, 3) float, m
     point : (N, 3) float, m   NaN where ``valid`` is False
     covariance : (N, 3, 3) float, m^2   NaN where not valid
-    valid : (N,) bool   False for non-finite or inconsistent leg readings
+    valid : (N,) bool   ``status == 0``: the samples the kinematics node publishes
+    status : (N,) int8   :data:`~cmm_ros.core.errormodel.STATUS_NAMES` index per sample
+        (non_finite, out_of_range, inconsistent, singular: the node's refusal reasons)
     """
 
     stamp_ns: IntArray
@@ -53,40 +55,40 @@ class Reprocessed:
     point: FloatArray
     covariance: FloatArray
     valid: NDArray[np.bool_]
+    status: NDArray[np.int8]
 
 
-def recompute(stamp_ns: Any, legs: Any, config: CmmConfig, noise_sigma: float = 0.0
-              ) -> Reprocessed:
+def recompute(stamp_ns: Any, legs: Any, config: CmmConfig, noise_sigma: float = 0.0,
+              range_margin: float = DEFAULT_RANGE_MARGIN) -> Reprocessed:
     """Probe points and position covariances for recorded leg readings.
+
+    The kinematics node's own path (:meth:`KinematicsModel.solve`), so offline equals
+    online by construction, range checks included.
 
     Parameters
     ----------
     stamp_ns : (N,) int array, ns
     legs : (N, 3) float array, m
-        Interferometer readings; rows with non-finite or non-positive values are
-        marked invalid (not an error: a recording may hold beam interruptions).
+        Interferometer readings; samples the node would refuse (non-finite, a
+        physical leg outside [l_min - range_margin, l_max + range_margin], no real
+        solution, singular) are marked invalid with their status (not an error: a
+        recording may hold beam interruptions).
     config : CmmConfig
     noise_sigma : float, m
         The kinematics node's ``noise_sigma``: its random part is added as the node
         does (0 = the systematic part only, what nodes before it published).
+    range_margin : float, m
+        The kinematics node's ``range_margin``.
     """
     legs = np.asarray(legs, dtype=float).reshape(-1, 3)
     stamps = np.asarray(stamp_ns, dtype=np.int64).reshape(-1)
     if stamps.shape[0] != legs.shape[0]:
         raise ValueError(f'{stamps.shape[0]} stamps for {legs.shape[0]} leg samples')
-    n = legs.shape[0]
-    ok = np.isfinite(legs).all(axis=1) & (legs > 0).all(axis=1)
-    point = np.full((n, 3), np.nan)
-    cov = np.full((n, 3, 3), np.nan)
-    if ok.any():
-        pts, valid = forward_masked(legs[ok], config.geometry)
-        idx = np.flatnonzero(ok)[valid]
-        point[idx] = pts[valid]
-        if idx.size:
-            lam = total_parameter_covariance(config.parameter_covariance, noise_sigma)
-            cov[idx] = output_covariance(point[idx], config.geometry, lam)
-        ok[np.flatnonzero(ok)[~valid]] = False
-    return Reprocessed(stamps, legs, point, cov, ok)
+    model = KinematicsModel(config.geometry,
+                            total_parameter_covariance(config.parameter_covariance, noise_sigma),
+                            range_margin)
+    point, cov, status = model.solve(legs)
+    return Reprocessed(stamps, legs, point, cov, status == 0, status)
 
 
 @dataclass
@@ -283,7 +285,9 @@ def reprocess_bag(path: str | os.PathLike[str], config: CmmConfig | None = None,
     # the node's reading noise, when the session recorded it (older bags: none)
     kin = (info.session_config or {}).get('kinematics') or {}
     noise = float(kin.get('noise_sigma', 0.0)) if isinstance(kin, dict) else 0.0
-    result = recompute(js.stamp_ns, js.position, cfg, noise)
+    margin = (float(kin.get('range_margin', DEFAULT_RANGE_MARGIN)) if isinstance(kin, dict)
+              else DEFAULT_RANGE_MARGIN)
+    result = recompute(js.stamp_ns, js.position, cfg, noise, margin)
     diff = expl = None
     cov_rel = None
     if point_topic in info.topics:

@@ -2,8 +2,10 @@
 
 It holds what a session's stack would publish for a straight scan, computed with the
 core only: ``/joint_states`` (leg readings of the given geometry by inverse
-kinematics, optionally with noise), ``/probe/point`` and ``/probe/pose`` (forward
-kinematics and covariance with the same geometry, as ``kinematics_node`` does), and
+kinematics, optionally with noise), ``/probe/point`` and ``/probe/pose`` (through
+:func:`cmm_ros.bag.reprocess.recompute`, i.e. the kinematics node's
+``KinematicsModel`` with the same geometry: samples the node would refuse are not
+written to the probe topics), and
 the ``cmm_ros.session`` record. Real session bags come from ``cmm session``
 (docs/recording.md).
 """
@@ -17,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from ..core.config import CmmConfig
-from ..core.errormodel import output_covariance
-from ..core.kinematics import forward, inverse
+from ..core.kinematics import inverse
 from . import _cdr
+from .reprocess import recompute
 from .writer import BagWriter, make_session_config
 
 __all__ = ['scan_points', 'write_synthetic_session']
@@ -54,12 +56,14 @@ def write_synthetic_session(path: str | os.PathLike[str], config: CmmConfig | No
     rng = np.random.default_rng(seed)
     pts = scan_points(n)
     legs = inverse(pts, cfg.geometry) + rng.standard_normal((n, 3)) * noise_sigma
-    computed = forward(legs, cfg.geometry)
-    cov = output_covariance(computed, cfg.geometry, cfg.parameter_covariance)
     stamps = start_ns + np.round(np.arange(n) * 1e9 / rate_hz).astype(np.int64)
+    out = recompute(stamps, legs, cfg)
+    ok = out.valid
     js = _cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
-    pp = _cdr.encode_point_stamped(stamps, computed)
-    pose = _cdr.encode_pose_with_covariance_stamped(stamps, computed, cov)
+    pp = _cdr.encode_point_stamped(stamps[ok], out.point[ok])
+    pose = _cdr.encode_pose_with_covariance_stamped(stamps[ok], out.point[ok],
+                                                    out.covariance[ok])
+    published = np.cumsum(ok) - 1  # index into pp / pose of sample i (when ok[i])
     session: dict[str, Any] = make_session_config(cfg, seed=seed, synthetic=True)
     with BagWriter(path, overwrite=overwrite, session_config=session,
                    chunk_size=chunk_size) as w:
@@ -69,6 +73,8 @@ def write_synthetic_session(path: str | os.PathLike[str], config: CmmConfig | No
             w.add_topic(topic, type_name, _QOS)
         for i, s in enumerate(stamps.tolist()):
             w.write('/joint_states', js[i], s + latency_ns, s)
-            w.write('/probe/point', pp[i], s + 2 * latency_ns, s + latency_ns)
-            w.write('/probe/pose', pose[i], s + 2 * latency_ns, s + latency_ns)
+            if ok[i]:
+                j = int(published[i])
+                w.write('/probe/point', pp[j], s + 2 * latency_ns, s + latency_ns)
+                w.write('/probe/pose', pose[j], s + 2 * latency_ns, s + latency_ns)
         return w.path

@@ -9,6 +9,8 @@ medians of ``--repeats`` runs; nothing here asserts a speed.
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -70,6 +72,16 @@ def _baseline_cov(points: np.ndarray, geometry: Geometry, lam: np.ndarray) -> np
     return out
 
 
+def _baseline_chain(legs: np.ndarray, geometry: Geometry, lam: np.ndarray) -> np.ndarray:
+    """The per-sample baseline of the node's path: forward kinematics, then covariance."""
+    return _baseline_cov(_baseline_fk(legs, geometry), geometry, lam)
+
+
+def _solve_each(model: KinematicsModel, legs: list[list[float]]) -> list[Any]:
+    """The per-message path: one :meth:`KinematicsModel.solve_one` call per sample."""
+    return [model.solve_one(*row) for row in legs]
+
+
 def _baseline_mc(point: np.ndarray, cfg: CmmConfig, trials: int, seed: int) -> np.ndarray:
     """Per-trial Monte Carlo: draw 15 parameters, 2x2 solve, z."""
     g = cfg.geometry
@@ -118,7 +130,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     results: dict[str, Any] = {'suite': SUITE_NAME, 'samples': n, 'trials': trials,
                                'baseline_samples': nb, 'repeats': repeats}
-    cases = [
+    cases: list[tuple[str, int, Callable[[], Any], int, Callable[[], Any]]] = [
         ('forward_kinematics', n, lambda: forward(legs, g),
          nb, lambda: _baseline_fk(sub_legs, g)),
         ('forward_kinematics+covariance', n,
@@ -146,12 +158,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         np.testing.assert_allclose(co[:50, 5], ref[:, 2, 2], rtol=1e-9)
         one = model.solve_one(*legs1[0])[2]
         assert abs(one[0] - ref[0, 0, 0]) <= 1e-9 * ref[0, 0, 0]
+        chain_base = partial(_baseline_chain, sub_legs, g, lm)
         cases.append((f'node batch solve_into, {label} Lambda', n,
-                      lambda m=model: m.solve_into(legs, po, co),
-                      nb, lambda lm=lm: _baseline_cov(_baseline_fk(sub_legs, g), g, lm)))
+                      partial(model.solve_into, legs, po, co), nb, chain_base))
         cases.append((f'node per-message solve_one, {label}', n1,
-                      lambda m=model: [m.solve_one(*row) for row in legs1],
-                      nb, lambda lm=lm: _baseline_cov(_baseline_fk(sub_legs, g), g, lm)))
+                      partial(_solve_each, model, legs1), nb, chain_base))
     for name, size, batch, bsize, base in cases:
         t_batch = median_time(batch, repeats)
         t_base = median_time(base, max(1, repeats // 2))

@@ -158,7 +158,8 @@ def write_block_bag(path: Path, n: int, block: int = 10000, rate: float = 1e6) -
             w.write('/joint_states_block',
                     serialize_message(pack_legs(stamps, legs, np.ones(k.size, bool))), t0, t0)
             w.write('/probe/points_block', serialize_message(
-                pack_probe(t0, (stamps - t0) * 1e-9, p, c, s, 'cmm_frame')), t0, t0)
+                pack_probe(t0, ((stamps - t0) * 1e-9).astype(np.float64), p, c, s,
+                           'cmm_frame')), t0, t0)
     return path
 
 

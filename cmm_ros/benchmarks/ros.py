@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for where, kind in configs:
         for rate in rates:
             say(f'{where} {kind} executor, {rate:g} Hz offered, {repeats} x {duration:g} s:')
-            per_chain = {}
+            per_chain: dict[str, Any] = {}
             runs: dict[str, list[dict[str, float]]] = {'echo': [], 'pipeline': []}
             for _ in range(repeats):
                 for chain in ('echo', 'pipeline'):  # interleaved: same load for both

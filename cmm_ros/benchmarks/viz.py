@@ -60,7 +60,8 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
     cfg = CmmConfig()
     p = np.array([0.01, 0.02, 0.4])
     cov = np.asarray(output_covariance(p, cfg.geometry, cfg.parameter_covariance)).reshape(3, 3)
-    upper = (cov[0, 0], cov[0, 1], cov[0, 2], cov[1, 1], cov[1, 2], cov[2, 2])
+    upper = (float(cov[0, 0]), float(cov[0, 1]), float(cov[0, 2]), float(cov[1, 1]),
+             float(cov[1, 2]), float(cov[2, 2]))
     enc = ProbeEncoder('cmm_frame')
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=[])
@@ -80,7 +81,7 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
             start_count = count_fn()
             t0 = time.process_time()
             for i in range(samples):
-                pub.publish(enc.pose(1_000_000_000 + i * 1_000_000, *p, upper))
+                pub.publish(enc.pose(1_000_000_000 + i * 1_000_000, p[0], p[1], p[2], upper))
                 ex.spin_once(timeout_sec=0)  # taken at once, as a live executor does
             deadline = time.monotonic() + 20.0
             while count_fn() - start_count < samples and time.monotonic() < deadline:

@@ -292,7 +292,7 @@ def _sigma_map(args: argparse.Namespace) -> int:
     sx, sy, sz = sig[..., 0], sig[..., 1], sig[..., 2]
     c = args.n // 2
     corners = [(0, 0), (0, -1), (-1, 0), (-1, -1)]
-    summary = {}
+    summary: dict[str, dict[str, Any]] = {}
     rows = []
     for name, s in (('sigma_x', sx), ('sigma_y', sy), ('sigma_z', sz)):
         imax = np.unravel_index(np.argmax(s), s.shape)

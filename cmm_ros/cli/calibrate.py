@@ -331,14 +331,15 @@ def _calibration_text(res: CalibrationResult, validation: dict[str, Any] | None,
     dev = res.machine - res.machine_nominal
     rows = [(n, res.machine_nominal[i] * 1e3, res.machine[i] * 1e3, dev[i] * 1e6,
              res.sigma[i] * 1e6) for i, n in enumerate(MACHINE_PARAMETER_NAMES)]
-    rows = [(r[0], f'{r[1]:.6f}', f'{r[2]:.6f}', f'{r[3]:+.3f}', f'{r[4]:.3f}') for r in rows]
+    cells: list[tuple[str, ...]] = [
+        (r[0], f'{r[1]:.6f}', f'{r[2]:.6f}', f'{r[3]:+.3f}', f'{r[4]:.3f}') for r in rows]
     heads: tuple[str, ...] = ('param', 'nominal mm', 'identified mm', 'dev um', 'u um')
     if true_m is not None:  # simulated: the truth is known
         tdev = (np.asarray(true_m) - res.machine_nominal) * 1e6
-        rows = [(*r, f'{tdev[i]:+.3f}', f'{dev[i] * 1e6 - tdev[i]:+.3f}')
-                for i, r in enumerate(rows)]
+        cells = [(*r, f'{tdev[i]:+.3f}', f'{dev[i] * 1e6 - tdev[i]:+.3f}')
+                 for i, r in enumerate(cells)]
         heads = (*heads, 'true dev um', 'error um')
-    lines.append(make_table(heads, rows))
+    lines.append(make_table(heads, cells))
     lines += ['', f'residuals (readings): RMS {res.residual_rms * 1e9:.1f} nm observed, '
                   f'{res.predicted_residual_rms * 1e9:.1f} nm predicted '
                   f'(noise + artifact uncertainty); nominal geometry: '

@@ -18,6 +18,7 @@ from ..core.geometry import GeometryError
 from ..core.gum_inputs import load_correlation
 from ..core.kinematics import inverse
 from ..core.task import (
+    Distribution,
     Task,
     TaskSimulation,
     TaskUncertainty,
@@ -210,8 +211,8 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(f'--machines must be 0 (no Monte Carlo) or >= 2, got {args.machines}')
     lam, lam_from = parameter_covariance(args, cfg.parameter_covariance)
     diagonal = not np.count_nonzero(lam - np.diag(np.diag(lam)))
-    dist = args.distribution or ('uniform' if cfg.convention == 'rectangular' and diagonal
-                                 else 'normal')
+    dist: Distribution = args.distribution or (
+        'uniform' if cfg.convention == 'rectangular' and diagonal else 'normal')
     tasks = build_tasks(args)
     for task in tasks:
         _check_reachable(task, cfg)

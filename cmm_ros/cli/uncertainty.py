@@ -272,9 +272,10 @@ def _grid(args: argparse.Namespace) -> int:
     nx, ny, nz = args.grid
     if min(nx, ny, nz) < 1 or nx * ny * nz > 2000:
         raise CliError(f'--grid needs 1..2000 points in all, got {nx} x {ny} x {nz}')
-    xs = np.linspace(*args.x_range, nx)
-    ys = np.linspace(*args.y_range, ny)
-    zs = np.linspace(*args.z_range, nz)
+    (x0, x1), (y0, y1), (z0, z1) = args.x_range, args.y_range, args.z_range
+    xs = np.linspace(x0, x1, nx)
+    ys = np.linspace(y0, y1, ny)
+    zs = np.linspace(z0, z1, nz)
     with progress(total=nx * ny * nz, desc='validation grid', unit='pt',
                   disable=True if args.json else None) as bar:
         res = gum.validate_grid(cfg, xs, ys, zs, p=args.p, ndig=args.ndig,

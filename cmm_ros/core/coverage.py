@@ -33,6 +33,7 @@ from scipy.stats import beta
 
 from .errormodel import K95_3D, KinematicsModel
 from .geometry import Geometry, Tolerances
+from .kinematics import physical_lengths
 
 __all__ = [
     'K95_3D',
@@ -189,9 +190,7 @@ def true_errors(model: KinematicsModel, a: Any, b: Any, o: Any, points: Any,
     o = np.asarray(o, dtype=float)
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     n, p = a.shape[0], pts.shape[0]
-    ux = pts[None, :, 0:1] - a[:, None, :]
-    uy = pts[None, :, 1:2] - b[:, None, :]
-    legs = np.sqrt(ux * ux + uy * uy + pts[None, :, 2:3] ** 2) - o[:, None, :]  # readings
+    legs = physical_lengths(pts[None], a[:, None, :], b[:, None, :]) - o[:, None, :]  # readings
     if noise_sigma > 0.0:
         if rng is None:
             raise ValueError('noise_sigma > 0 needs an rng')

@@ -36,11 +36,16 @@ __all__ = [
     'machine_covariance',
     'principal_sigma',
     'K95_3D',
+    'DEFAULT_RANGE_MARGIN',
     'KinematicsModel',
     'STATUS_NAMES',
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: Default accepted excess of a physical leg beyond [l_min, l_max], m (the kinematics
+#: node's ``range_margin`` parameter and the offline reprocessing use the same value).
+DEFAULT_RANGE_MARGIN = 1e-6
 
 #: 95 % coverage factor of a 3-D Gaussian ellipsoid: sqrt(chi2_3^-1(0.95)) (JCGM 102 7.7).
 K95_3D = 2.7954834829151074

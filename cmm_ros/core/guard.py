@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from .config import CmmConfig
 from .errormodel import K95_3D, output_covariance, principal_sigma
+from .kinematics import physical_lengths
 
 __all__ = ['REASONS', 'GuardLimits', 'GuardDecision', 'GuardEvaluation', 'WorkspaceGuard']
 
@@ -189,10 +190,8 @@ class WorkspaceGuard:
         margin = np.where(finite, self.frame_margin(safe), np.nan)
         outside = finite & ~(margin >= self.limits.frame_margin)
         reason[outside & (reason < 0)] = REASONS.index('outside_frame')
-        ux = safe[:, 0:1] - self._a
-        uy = safe[:, 1:2] - self._b
         with np.errstate(over='ignore', invalid='ignore'):  # huge targets -> inf: unreachable
-            legs = np.sqrt(ux * ux + uy * uy + safe[:, 2:3] ** 2)
+            legs = physical_lengths(safe, self._a, self._b)
         legs[~finite] = np.nan
         z = safe[:, 2]
         in_range = (z > 0.0) & ((legs >= g.l_min) & (legs <= g.l_max)).all(axis=1)

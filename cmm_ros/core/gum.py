@@ -25,12 +25,12 @@ Every length is in metres; every stochastic function takes a seed or Generator.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
 from .config import CmmConfig
@@ -607,8 +607,8 @@ class GridValidation:
         return out
 
 
-def validate_grid(config: CmmConfig, xs: Sequence[float], ys: Sequence[float],
-                  zs: Sequence[float], *, p: float = 0.95, ndig: int = 2,
+def validate_grid(config: CmmConfig, xs: ArrayLike, ys: ArrayLike, zs: ArrayLike, *,
+                  p: float = 0.95, ndig: int = 2,
                   distribution: InputDistribution | None = None,
                   correlation: Any | None = None, seed: int = 0,
                   max_trials: int = DEFAULT_MAX_TRIALS,
@@ -622,7 +622,7 @@ def validate_grid(config: CmmConfig, xs: Sequence[float], ys: Sequence[float],
     Parameters
     ----------
     config : CmmConfig
-    xs, ys, zs : sequences of float, m
+    xs, ys, zs : (nx,), (ny,), (nz,) array_like, m
     progress : callable, optional
         Called with 1 after each point (e.g. a tqdm ``update``).
     Other parameters as in :func:`evaluate`.

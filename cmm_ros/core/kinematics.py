@@ -30,6 +30,7 @@ __all__ = [
     'as_points',
     'as_legs',
     'inverse',
+    'physical_lengths',
     'forward',
     'forward_masked',
     'forward_ab',
@@ -93,6 +94,29 @@ def as_legs(legs: Any) -> tuple[FloatArray, bool]:
     return arr, single
 
 
+def physical_lengths(points: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """Physical leg lengths ``L_i = |(x - a_i, y - b_i, z)|`` (no validation).
+
+    The one writing of the inverse-kinematics formula; :func:`inverse` is this minus
+    the leg offsets.
+
+    Parameters
+    ----------
+    points : (..., 3) float array, m
+    a, b : (3,) float arrays, m
+        Planar joint offsets (``Geometry.joint_offsets()``), or any shape ending in 3
+        that broadcasts against ``points`` (e.g. ``(M, 1, 3)`` for M machines against
+        ``(1, N, 3)`` points).
+
+    Returns
+    -------
+    (..., 3) float array, m (inf or NaN where the points are)
+    """
+    dx = points[..., 0:1] - a
+    dy = points[..., 1:2] - b
+    return np.asarray(np.sqrt(dx * dx + dy * dy + points[..., 2:3] ** 2))
+
+
 def inverse(points: Any, geometry: Geometry) -> FloatArray:
     """Leg readings for probe positions (inverse kinematics).
 
@@ -109,9 +133,7 @@ def inverse(points: Any, geometry: Geometry) -> FloatArray:
     """
     pts, single = as_points(points)
     a, b = geometry.joint_offsets()
-    dx = pts[:, 0:1] - a
-    dy = pts[:, 1:2] - b
-    lengths = np.sqrt(dx * dx + dy * dy + pts[:, 2:3] ** 2) - np.asarray(geometry.leg_offset)
+    lengths = physical_lengths(pts, a, b) - np.asarray(geometry.leg_offset)
     return lengths[0] if single else lengths
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import Geometry, Tolerances
-from .kinematics import inverse
+from .kinematics import inverse, physical_lengths
 
 __all__ = ['draw_true_geometry', 'measure_legs', 'PICOMETRE', 'BeamSettings', 'Samples',
            'move_towards', 'VirtualMachine']
@@ -266,7 +266,7 @@ class VirtualMachine:
                 vel[moving] = delta * (self.max_speed / dist)
             ux = pos[:, 0:1] - self._a
             uy = pos[:, 1:2] - self._b
-            phys = np.sqrt(ux * ux + uy * uy + pos[:, 2:3] ** 2)
+            phys = physical_lengths(pos, self._a, self._b)
             exact = phys - np.asarray(self.true_geometry.leg_offset)  # = inverse(pos)
             rates = (ux * vel[:, 0:1] + uy * vel[:, 1:2] + pos[:, 2:3] * vel[:, 2:3]) / phys
         # measure_legs' arithmetic, in place: round((exact + noise * sigma) / q) * q

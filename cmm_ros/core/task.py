@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from .errormodel import jacobian, leg_jacobian, validate_parameter_covariance
 from .geometry import Geometry
-from .kinematics import forward_ab
+from .kinematics import forward_ab, physical_lengths
 
 __all__ = [
     'TaskError',
@@ -621,9 +621,7 @@ def simulate_task(task: Task, geometry: Geometry, param_cov: Any, *, machines: i
         tp, tf = tp0 + d[:, 9:12], tf0 + d[:, 12:15]
         a = rf * np.cos(tf) - rp * np.cos(tp)                       # (m, 3)
         b = rf * np.sin(tf) - rp * np.sin(tp)
-        phys = np.sqrt((x[None, :, 0:1] - a[:, None, :]) ** 2
-                       + (x[None, :, 1:2] - b[:, None, :]) ** 2
-                       + x[None, :, 2:3] ** 2)                      # (m, N, 3)
+        phys = physical_lengths(x[None], a[:, None, :], b[:, None, :])  # (m, N, 3)
         readings = phys - (o0 + d[:, None, 0:3])
         noise = rng.standard_normal(readings.shape) * sd
         for target_e, target_fl, r in ((errs_sys, False, readings),

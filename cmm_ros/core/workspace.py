@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from .errormodel import output_covariance, validate_parameter_covariance
 from .geometry import Geometry
-from .kinematics import as_points, forward_masked
+from .kinematics import as_points, forward_masked, physical_lengths
 
 __all__ = [
     'REASONS', 'Reachability', 'reachability', 'classify_legs', 'column_limits',
@@ -104,7 +104,7 @@ def reachability(points: Any, geometry: Geometry) -> Reachability:
     """
     pts, _ = as_points(points)
     a, b = geometry.joint_offsets()
-    lengths = np.sqrt((pts[:, 0:1] - a) ** 2 + (pts[:, 1:2] - b) ** 2 + pts[:, 2:3] ** 2)
+    lengths = physical_lengths(pts, a, b)
     return _classify(pts, lengths, geometry)
 
 

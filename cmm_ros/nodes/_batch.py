@@ -61,7 +61,7 @@ def pack_block(stamp_ns: int, frame_id: str, fields: Sequence[str],
     if block.ndim != 2 or block.shape[1] != len(fields):
         raise BlockError(f'block must have shape (N, {len(fields)}), got {block.shape}')
     data = array.array('B')
-    data.frombytes(memoryview(block).cast('B'))
+    data.frombytes(block.data.cast('B'))
     return block_message(stamp_ns, frame_id, fields, data)
 
 

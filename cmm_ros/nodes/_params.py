@@ -224,9 +224,9 @@ class NodeParameters:
         overrides = getattr(node, '_parameter_overrides', None)
         if isinstance(overrides, dict):  # rclpy keeps the overrides here until declared
             for name, param in list(overrides.items()):
-                spec = self.specs.get(name)
-                if spec is not None:
-                    overrides[name] = _as_double(spec, param)
+                known = self.specs.get(name)
+                if known is not None:
+                    overrides[name] = _as_double(known, param)
         node.add_pre_set_parameters_callback(self._pre_set)
         for spec in all_specs:
             self._declare(spec)

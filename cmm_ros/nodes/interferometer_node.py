@@ -36,6 +36,7 @@ from sensor_msgs.msg import JointState, PointCloud2
 from ..core.config import CmmConfig
 from ..core.geometry import Geometry
 from ..core.guard import GuardLimits, WorkspaceGuard
+from ..core.kinematics import physical_lengths
 from ..core.simulator import PICOMETRE, BeamSettings, VirtualMachine, draw_true_geometry
 from . import _diagnostics as diag
 from ._batch import pack_legs
@@ -117,7 +118,7 @@ def _check(values: Mapping[str, Any], config: CmmConfig) -> None:
     true = _true_geometry(values, config)
     pos = np.asarray(values['simulator.initial_position'], dtype=float)
     a, b = true.joint_offsets()
-    legs = np.sqrt((pos[0] - a) ** 2 + (pos[1] - b) ** 2 + pos[2] ** 2)
+    legs = physical_lengths(pos.reshape(1, 3), a, b)[0]
     if not (pos[2] > 0 and ((legs >= true.l_min) & (legs <= true.l_max)).all()):
         raise ValueError(f'simulator.initial_position {pos.tolist()} m is not reachable '
                          f'(legs {legs.tolist()} m, range [{true.l_min}, {true.l_max}] m)')
@@ -292,7 +293,7 @@ class InterferometerNode(Node):
             self._next_k += bs
             stamps_ns = self._t0_ns + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
             samples = self.machine.sample(k / self.rate_hz)
-            ok = samples.beam_ok.all(axis=1)
+            ok = np.asarray(samples.beam_ok.all(axis=1), dtype=np.bool_)
             self.samples_invalid += int(bs - np.count_nonzero(ok))
             pub.publish(pack_legs(stamps_ns, samples.legs, ok))
             self.blocks_published += 1

@@ -53,10 +53,17 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
+from rclpy.clock import ROSClock
 from rclpy.node import Node
 from sensor_msgs.msg import JointState, PointCloud2
 
-from ..core.errormodel import STATUS_NAMES, KinematicsModel, output_covariance, principal_sigma
+from ..core.errormodel import (
+    DEFAULT_RANGE_MARGIN,
+    STATUS_NAMES,
+    KinematicsModel,
+    output_covariance,
+    principal_sigma,
+)
 from ..core.task import random_covariance, total_parameter_covariance
 from . import _diagnostics as diag
 from ._batch import PROBE_FIELDS, BlockError, block_message, new_block, unpack_legs
@@ -95,7 +102,7 @@ def node_specs() -> list[ParamSpec]:
         ParamSpec('qos.block_depth', 100, 'history depth of joint_states_block and '
                   'probe/points_block (RELIABLE; blocks, not samples)', '', 1, 10000,
                   read_only=True),
-        ParamSpec('range_margin', 1e-6, 'accepted excess of a physical leg beyond '
+        ParamSpec('range_margin', DEFAULT_RANGE_MARGIN, 'accepted excess of a physical leg beyond '
                   '[l_min, l_max]', 'm', 0.0, 1e-2, safety=True),
         ParamSpec('max_future', 5.0, 'refuse a sample (reason future) stamped more than this '
                   'ahead of the node clock, whatever max_sample_age; 0 = off (then one '
@@ -217,7 +224,7 @@ class KinematicsNode(Node):
     def _now_ns(self) -> int:
         """The node's ROS time in ns (wall time unless use_sim_time; 0 before any /clock)."""
         clock = self.get_clock()
-        if clock.ros_time_is_active:
+        if isinstance(clock, ROSClock) and clock.ros_time_is_active:
             return int(clock.now().nanoseconds)
         return time.time_ns()
 
@@ -254,7 +261,8 @@ class KinematicsNode(Node):
         return (np.array(p), np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]), stamp_ns)
 
     def _solve(self, msg: JointState) -> tuple[int, tuple[float, float, float],
-                                               tuple[float, ...], int]:
+                                               tuple[float, float, float, float, float, float],
+                                               int]:
         l1, l2, l3, stamp_ns = legs_tuple_from_joint_state(msg)
         if msg.header.stamp.nanosec >= 1_000_000_000:
             raise SampleError('invalid_stamp', f'nanosec {msg.header.stamp.nanosec} >= 1e9')

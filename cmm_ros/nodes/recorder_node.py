@@ -205,7 +205,10 @@ class SessionRecorder(Node):
         qos = recorder_qos(self._depth)
         if any(topic == self.resolve_topic_name(t) for t in LATCHED_TOPICS):
             qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
-        self._subs[topic] = self.create_subscription(cls, topic, callback, qos, raw=True)
+        # rclpy passes the MessageInfo to a two-argument callback (Jazzy), but its
+        # annotation only admits Callable[[msg], None]
+        self._subs[topic] = self.create_subscription(
+            cls, topic, callback, qos, raw=True)  # type: ignore[arg-type]
 
     def _on_timer(self) -> None:
         if self._closed:

@@ -33,7 +33,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rclpy.clock import Clock, ClockType
+from rclpy.clock import Clock, ClockType, ROSClock
 from rclpy.node import Node
 
 from ..core.config import CmmConfig
@@ -159,7 +159,7 @@ class WorkspaceGuardNode(Node):
     def _now_ns(self) -> int | None:
         """The node's ROS time (wall time unless use_sim_time; None before any /clock)."""
         clock = self.get_clock()
-        if clock.ros_time_is_active:
+        if isinstance(clock, ROSClock) and clock.ros_time_is_active:
             now = int(clock.now().nanoseconds)
             return now or None
         return time.time_ns()
