@@ -59,11 +59,11 @@ def _check_batch_against_reference(lam: np.ndarray) -> None:
     scale = ref[:, [0, 3, 5]].max(axis=1, keepdims=True)  # largest variance per point
     err = np.abs(co - ref) / scale
     assert err.max() < 1e-12, err.max()
-    # and solve (the (N, 3, 3) form) is the same arithmetic
+    # and solve (the (N, 3, 3) form) runs the same kernels: bit-identical
     p2, c2, s2 = model.solve(legs)
     assert not s2.any()
     np.testing.assert_array_equal(p2, po)
-    np.testing.assert_allclose(_upper(c2), co, rtol=1e-13, atol=0)
+    np.testing.assert_array_equal(_upper(c2), co)
 
 
 def test_batch_kernel_diagonal_lambda_equals_reference() -> None:

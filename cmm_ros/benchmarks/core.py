@@ -4,6 +4,12 @@ Each batch figure is compared against a straightforward per-sample numpy baselin
 run in the same process: a Python loop over samples with ``np.linalg.solve`` per
 sample, timed on a subset (``--baseline``) and expressed per sample. Times are
 medians of ``--repeats`` runs; nothing here asserts a speed.
+
+The baselines (``_baseline_fk``, ``_baseline_cov``, ``_baseline_mc``) are deliberately
+a second, straightforward writing of the forward kinematics, of J Lambda J^T and of the
+Monte Carlo, independent of cmm_ros.core's kernels: they are what the batch figures are
+compared with, and a cross-check of the kernels before anything is timed. They are not
+used anywhere else.
 """
 
 from __future__ import annotations

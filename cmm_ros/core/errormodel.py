@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import PARAMETER_NAMES, Geometry, GeometryError, leg_block_indices
-from .kinematics import KinematicsError, _forward_block, as_points, forward_ab
+from .kinematics import KinematicsError, _forward_block, _forward_into, as_points, forward_ab
 
 __all__ = [
     'SingularConfigurationError',
@@ -223,26 +223,49 @@ def output_covariance(points: Any, geometry: Geometry, param_cov: Any) -> FloatA
     """
     lam = validate_parameter_covariance(param_cov)
     pts, single = as_points(points)
-    n = pts.shape[0]
-    cov = np.empty((n, 3, 3))
-    bad = np.zeros(n, dtype=bool)
     diagonal = np.count_nonzero(lam - np.diag(np.diag(lam))) == 0
-    consts = _LegConstants(geometry)
-    var = np.diag(lam)[_LEG_BLOCKS]  # (3, 5)
-    # chunks small enough that every temporary stays in cache (memory-bound otherwise)
-    for s in range(0, n, _CHUNK):
-        e = min(s + _CHUNK, n)
-        with np.errstate(divide='ignore', invalid='ignore'):  # singular points raise below
-            if diagonal:
-                bad[s:e] = _diagonal_covariance_chunk(pts[s:e], consts, var, cov[s:e])
-            else:
-                bad[s:e] = _full_covariance_chunk(pts[s:e], geometry, lam, cov[s:e])
+    with np.errstate(divide='ignore', invalid='ignore'):  # singular points raise below
+        cov, bad = _covariance(pts, _LegConstants(geometry), np.diag(lam)[_LEG_BLOCKS],
+                               None if diagonal else _machine_form(geometry, lam))
     if bad.any():
         idx = np.flatnonzero(bad)
         raise SingularConfigurationError(
             f'{idx.size} point(s) are at a singular configuration (legs coplanar), first '
             f'at index {idx[0]}: {pts[idx[0]].tolist()} m')
     return cov[0] if single else cov
+
+
+def _covariance(pts: FloatArray, c: _LegConstants, var: FloatArray,
+                lam_m: FloatArray | None) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Lambda_F (N, 3, 3) of (N, 3) points and the singular-point mask, chunk by chunk.
+
+    :func:`_diagonal_into` (``var`` (3, 5) variances in leg-block order) when ``lam_m``
+    is None, else :func:`_full_terms` with ``lam_m`` the (9, 9) machine form. Singular
+    points get garbage (possibly inf/NaN) covariances; the caller decides.
+    """
+    n = pts.shape[0]
+    cov = np.empty((n, 3, 3))
+    bad = np.zeros(n, dtype=bool)
+    work = np.empty((19, min(n, _CHUNK)))
+    # chunks small enough that every temporary stays in cache (memory-bound otherwise)
+    for s in range(0, n, _CHUNK):
+        e = min(s + _CHUNK, n)
+        if lam_m is None:
+            w = work[:, :e - s]
+            for j in range(3):
+                w[j] = pts[s:e, j]
+            _diagonal_into(w[0], w[1], w[2], c, var, w[3:9], w[9:19], bad[s:e])
+            xx, xy, xz, yy, yz, zz = w[3:9]
+        else:
+            xx, xy, xz, yy, yz, zz, bad[s:e] = _full_terms(pts[s:e], c, lam_m)
+        blk = cov[s:e]
+        blk[:, 0, 0] = xx
+        blk[:, 0, 1] = blk[:, 1, 0] = xy
+        blk[:, 0, 2] = blk[:, 2, 0] = xz
+        blk[:, 1, 1] = yy
+        blk[:, 1, 2] = blk[:, 2, 1] = yz
+        blk[:, 2, 2] = zz
+    return cov, bad
 
 
 #: Points per vectorised block in :func:`output_covariance`.
@@ -277,121 +300,102 @@ class _LegConstants:
             self.gamma[i] = a[j] * b[k] - a[k] * b[j]
 
 
-def _diagonal_covariance_chunk(pts: FloatArray, c: _LegConstants, var: FloatArray,
-                               out: FloatArray) -> NDArray[np.bool_]:
-    """Fill ``out`` (n,3,3) with sum_i d_i w_i w_i^T; returns the singular-point mask.
+def _diagonal_into(x: FloatArray, y: FloatArray, z: FloatArray, c: _LegConstants,
+                   var: FloatArray, acc: FloatArray, scratch: FloatArray,
+                   singular: NDArray[np.bool_]) -> None:
+    """The one writing of the diagonal-Lambda covariance sum_i d_i w_i w_i^T, in place.
 
-    ``d_i = sum_p c_ip^2 var_ip`` over leg i's five parameters (``var`` is (3, 5)).
+    ``d_i = sum_p c_ip^2 var_ip`` over leg i's five parameters (``var`` is (3, 5); the
+    coefficients c_ip and the columns w_i of U^-1 as in :class:`_Frames`), using
+    ``(ux sp - uy cp)^2 = rho^2 - (ux cp + uy sp)^2`` so that each angle costs one
+    product.
+
+    Parameters
+    ----------
+    x, y, z : (n,) float arrays, m
+        Coordinates of the points (contiguous).
+    c : _LegConstants
+    var : (3, 5) float array
+        Parameter variances in leg-block order.
+    acc : (6, n) float array
+        Receives xx, xy, xz, yy, yz, zz, m^2.
+    scratch : (10, n) float array
+        Work space (no allocation per call: :class:`KinematicsModel` reuses it).
+    singular : (n,) bool array
+        Receives the singular-point mask (the criterion of :class:`_Frames`).
     """
-    xx, xy, xz, yy, yz, zz, bad = _diagonal_terms(pts, c, var)
-    out[:, 0, 0] = xx
-    out[:, 0, 1] = xy
-    out[:, 0, 2] = xz
-    out[:, 1, 0] = xy
-    out[:, 1, 1] = yy
-    out[:, 1, 2] = yz
-    out[:, 2, 0] = xz
-    out[:, 2, 1] = yz
-    out[:, 2, 2] = zz
-    return bad
-
-
-def _diagonal_covariance_upper(pts: FloatArray, c: _LegConstants, var: FloatArray,
-                               out: FloatArray) -> NDArray[np.bool_]:
-    """As :func:`_diagonal_covariance_chunk` but into ``out`` (n, 6), the upper triangle
-    xx xy xz yy yz zz (may be a strided view); returns the singular-point mask."""
-    terms = _diagonal_terms(pts, c, var)
-    for j in range(6):
-        out[:, j] = terms[j]
-    return terms[6]
-
-
-def _diagonal_terms(pts: FloatArray, c: _LegConstants, var: FloatArray
-                    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
-                               FloatArray, NDArray[np.bool_]]:
-    """(xx, xy, xz, yy, yz, zz, singular) of the diagonal-Lambda covariance of (n, 3) pts."""
-    x = np.ascontiguousarray(pts[:, 0])
-    y = np.ascontiguousarray(pts[:, 1])
-    z = np.ascontiguousarray(pts[:, 2])
-    z2 = z * z
-    inv = 1.0 / (c.d2 * z)
-    xx = np.zeros_like(x)
-    xy = np.zeros_like(x)
-    yy = np.zeros_like(x)
-    xz = np.zeros_like(x)
-    yz = np.zeros_like(x)
-    zz = np.zeros_like(x)
-    lprod = np.ones_like(x)
-    t = np.empty_like(x)
+    mul, sub = np.multiply, np.subtract
+    xx, xy, xz, yy, yz, zz = acc
+    ux, uy, rho2, l2, d, t, u, lprod, z2, inv = scratch
+    mul(z, z, out=z2)
+    mul(z, c.d2, out=t)
+    np.divide(1.0, t, out=inv)
+    acc.fill(0.0)
+    lprod.fill(1.0)
     for i in range(3):
-        ux = x - c.a[i]
-        uy = y - c.b[i]
-        rho2 = ux * ux
-        rho2 += uy * uy
-        l2 = rho2 + z2
-        lprod *= l2
-        d = l2 * var[i, 0]
-        # Rp and thp: (ux cp + uy sp)^2 vRp + Rp^2 (ux sp - uy cp)^2 vthp
-        np.multiply(ux, c.cp[i], out=t)
-        t += uy * c.sp[i]
-        t *= t
         vp = c.rp[i] ** 2 * var[i, 3]
-        d += t * (var[i, 1] - vp)
-        d += rho2 * vp  # since (ux sp - uy cp)^2 = rho^2 - (ux cp + uy sp)^2
-        # Rf and thf
-        np.multiply(ux, c.cf[i], out=t)
-        t += uy * c.sf[i]
-        t *= t
         vf = c.rf[i] ** 2 * var[i, 4]
-        d += t * (var[i, 2] - vf)
-        d += rho2 * vf
         wxi, wyi = c.wx[i], c.wy[i]
-        xx += d * (wxi * wxi)
-        xy += d * (wxi * wyi)
-        yy += d * (wyi * wyi)
-        wz = x * c.alpha[i]
-        wz += y * c.beta[i]
-        wz += c.gamma[i]
-        wz *= inv
-        d *= wz
-        xz += d * wxi
-        yz += d * wyi
-        d *= wz
+        sub(x, c.a[i], out=ux)
+        sub(y, c.b[i], out=uy)
+        mul(ux, ux, out=rho2)
+        mul(uy, uy, out=u)
+        rho2 += u
+        np.add(rho2, z2, out=l2)
+        lprod *= l2
+        mul(l2, var[i, 0], out=d)
+        # Rp and thp: (ux cp + uy sp)^2 vRp + Rp^2 (ux sp - uy cp)^2 vthp
+        mul(ux, c.cp[i], out=t)
+        mul(uy, c.sp[i], out=u)
+        t += u
+        t *= t
+        t *= var[i, 1] - vp
+        d += t
+        mul(rho2, vp, out=u)
+        d += u
+        # Rf and thf
+        mul(ux, c.cf[i], out=t)
+        mul(uy, c.sf[i], out=u)
+        t += u
+        t *= t
+        t *= var[i, 2] - vf
+        d += t
+        mul(rho2, vf, out=u)
+        d += u
+        mul(d, wxi * wxi, out=u)
+        xx += u
+        mul(d, wxi * wyi, out=u)
+        xy += u
+        mul(d, wyi * wyi, out=u)
+        yy += u
+        # z component of w_i: (alpha_i x + beta_i y + gamma_i) / (D2 z)
+        mul(x, c.alpha[i], out=t)
+        mul(y, c.beta[i], out=u)
+        t += u
+        t += c.gamma[i]
+        t *= inv
+        d *= t
+        mul(d, wxi, out=u)
+        xz += u
+        mul(d, wyi, out=u)
+        yz += u
+        d *= t
         zz += d
-    det2 = c.d2 * c.d2 * z2
-    return xx, xy, xz, yy, yz, zz, ~(det2 > 1e-24 * lprod)
+    mul(z2, c.d2 * c.d2, out=t)
+    mul(lprod, 1e-24, out=u)
+    np.greater(t, u, out=singular)
+    np.logical_not(singular, out=singular)
 
 
 class _DiagonalKernel:
-    """Forward solution and diagonal-Lambda covariance of one chunk, in scratch buffers.
-
-    The arithmetic of :func:`~cmm_ros.core.kinematics._forward_block` followed by
-    :func:`_diagonal_terms`, operation for operation (bit-identical results), with every
-    temporary preallocated: no allocation (hence no page faults) per chunk.
-    """
+    """Scratch buffers for :func:`~cmm_ros.core.kinematics._forward_into` followed by
+    :func:`_diagonal_into` on one chunk: no allocation (hence no page faults) per chunk."""
 
     def __init__(self, c: _LegConstants, var: FloatArray, a: FloatArray, b: FloatArray,
                  size: int):
-        a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
-        b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2]
-        s1 = a1 * a1 + b1 * b1
-        self.m00, self.m01 = 2.0 * (a2 - a1), 2.0 * (b2 - b1)
-        self.m10, self.m11 = 2.0 * (a3 - a1), 2.0 * (b3 - b1)
-        self.k2, self.k3, self.s1 = (a2 * a2 + b2 * b2), (a3 * a3 + b3 * b3), s1
-        self.det = self.m00 * self.m11 - self.m01 * self.m10
-        self.ab = ((a1, b1), (a2, b2), (a3, b3))
-        self.d2 = c.d2
-        self.det2_scale = c.d2 * c.d2
-        self.legs = []
-        for i in range(3):
-            vp = c.rp[i] ** 2 * var[i, 3]
-            vf = c.rf[i] ** 2 * var[i, 4]
-            wxi, wyi = c.wx[i], c.wy[i]
-            self.legs.append((c.a[i], c.b[i], var[i, 0], c.cp[i], c.sp[i], var[i, 1] - vp, vp,
-                              c.cf[i], c.sf[i], var[i, 2] - vf, vf, wxi * wxi, wxi * wyi,
-                              wyi * wyi, c.alpha[i], c.beta[i], c.gamma[i], wxi, wyi))
+        self.c, self.var, self.a, self.b = c, var, a, b
         self.size = size
-        self.buf = np.empty((20, size))
+        self.buf = np.empty((23, size))
         self.ok = np.empty(size, dtype=bool)
         self.okb = np.empty(size, dtype=bool)
 
@@ -399,111 +403,18 @@ class _DiagonalKernel:
             valid: NDArray[np.bool_], singular: NDArray[np.bool_]) -> None:
         """Solve (n, 3) physical lengths ``phys`` (n <= size) into the given views."""
         n = phys.shape[0]
-        (x, y, z, r0, r1, t, u, rad, z2, inv, xx, xy, yy, xz, yz, zz, lprod, d, rho2,
-         l2) = (row[:n] for row in self.buf)
+        buf = self.buf[:, :n]
+        x, y, z = buf[0], buf[1], buf[2]
+        acc, scratch = buf[3:9], buf[9:19]
         ok, okb = self.ok[:n], self.okb[:n]
-        mul, add, sub = np.multiply, np.add, np.subtract
-        l1, l2_, l3 = phys[:, 0], phys[:, 1], phys[:, 2]
-        # forward (kinematics._forward_block)
-        sub(l1, l2_, out=t)
-        add(l1, l2_, out=u)
-        mul(t, u, out=r0)
-        r0 += self.k2
-        r0 -= self.s1
-        sub(l1, l3, out=t)
-        add(l1, l3, out=u)
-        mul(t, u, out=r1)
-        r1 += self.k3
-        r1 -= self.s1
-        mul(r0, self.m11, out=t)
-        mul(r1, self.m01, out=u)
-        sub(t, u, out=x)
-        x /= self.det
-        mul(r1, self.m00, out=t)
-        mul(r0, self.m10, out=u)
-        sub(t, u, out=y)
-        y /= self.det
-        rad.fill(0.0)
-        for li, (ai, bi) in zip((l1, l2_, l3), self.ab, strict=True):
-            mul(li, li, out=t)
-            sub(x, ai, out=u)
-            mul(u, u, out=u)
-            t -= u
-            sub(y, bi, out=u)
-            mul(u, u, out=u)
-            t -= u
-            rad += t
-        rad /= 3.0
-        np.greater(rad, 0.0, out=ok)
-        np.isfinite(rad, out=okb)
-        ok &= okb
-        np.isfinite(x, out=okb)
-        ok &= okb
-        np.isfinite(y, out=okb)
-        ok &= okb
+        _forward_into(phys, self.a, self.b, x, y, z, ok, buf[19:23], okb)
         valid[:] = ok
-        np.sqrt(rad, out=z, where=ok)
-        z[~ok] = 1.0
         points_out[:, 0] = x
         points_out[:, 1] = y
         points_out[:, 2] = z
-        # covariance (_diagonal_terms), on the same x, y, z
-        mul(z, z, out=z2)
-        mul(z, self.d2, out=t)
-        np.divide(1.0, t, out=inv)
-        for acc in (xx, xy, yy, xz, yz, zz):
-            acc.fill(0.0)
-        lprod.fill(1.0)
-        for (ai, bi, v0, cp, sp, vp_rest, vp, cf, sf, vf_rest, vf, wxx, wxy, wyy, al, be, ga,
-             wxi, wyi) in self.legs:
-            sub(x, ai, out=r0)  # ux
-            sub(y, bi, out=r1)  # uy
-            mul(r0, r0, out=rho2)
-            mul(r1, r1, out=u)
-            rho2 += u
-            add(rho2, z2, out=l2)
-            lprod *= l2
-            mul(l2, v0, out=d)
-            mul(r0, cp, out=t)
-            mul(r1, sp, out=u)
-            t += u
-            t *= t
-            t *= vp_rest
-            d += t
-            mul(rho2, vp, out=u)
-            d += u
-            mul(r0, cf, out=t)
-            mul(r1, sf, out=u)
-            t += u
-            t *= t
-            t *= vf_rest
-            d += t
-            mul(rho2, vf, out=u)
-            d += u
-            mul(d, wxx, out=u)
-            xx += u
-            mul(d, wxy, out=u)
-            xy += u
-            mul(d, wyy, out=u)
-            yy += u
-            mul(x, al, out=t)
-            mul(y, be, out=u)
-            t += u
-            t += ga
-            t *= inv
-            d *= t
-            mul(d, wxi, out=u)
-            xz += u
-            mul(d, wyi, out=u)
-            yz += u
-            d *= t
-            zz += d
-        for j, acc in enumerate((xx, xy, xz, yy, yz, zz)):
-            cov_out[:, j] = acc
-        mul(z2, self.det2_scale, out=t)
-        mul(lprod, 1e-24, out=u)
-        np.greater(t, u, out=okb)
-        np.logical_not(okb, out=singular)
+        _diagonal_into(x, y, z, self.c, self.var, acc, scratch, singular)
+        for j in range(6):
+            cov_out[:, j] = acc[j]
         if not ok.all():
             points_out[~ok] = np.nan
 
@@ -527,7 +438,11 @@ def machine_covariance(geometry: Geometry, param_cov: Any) -> FloatArray:
     (9, 9) float array, m^2
         In leg-block order ``a1 b1 o1 a2 b2 o2 a3 b3 o3``.
     """
-    lam = validate_parameter_covariance(param_cov)
+    return _machine_form(geometry, validate_parameter_covariance(param_cov))
+
+
+def _machine_form(geometry: Geometry, lam: FloatArray) -> FloatArray:
+    """:func:`machine_covariance` of an already validated (15, 15) ``lam``."""
     rf = np.asarray(geometry.frame_radius)
     rp = np.asarray(geometry.platform_radius)
     cf, sf = np.cos(geometry.frame_angle), np.sin(geometry.frame_angle)
@@ -597,29 +512,6 @@ def _full_terms(pts: FloatArray, c: _LegConstants, lam_m: FloatArray
     return xx, xy, xz, yy, yz, zz, ~(det2 > 1e-24 * lprod)
 
 
-def _full_covariance_chunk(pts: FloatArray, geometry: Geometry, lam: FloatArray,
-                           out: FloatArray) -> NDArray[np.bool_]:
-    """Fill ``out`` (n,3,3) with U^-1 (C Lambda C^T) U^-T for a full Lambda; singular mask."""
-    try:
-        fr = _Frames(pts, geometry)
-    except SingularConfigurationError:
-        # the caller raises for the whole batch; only the mask is needed
-        a, b = geometry.joint_offsets()
-        z = pts[:, 2]
-        l2 = (pts[:, 0:1] - a) ** 2 + (pts[:, 1:2] - b) ** 2 + (z * z)[:, None]
-        d2 = float((a[1] - a[0]) * (b[2] - b[0]) - (a[2] - a[0]) * (b[1] - b[0]))
-        return ~((d2 * z) ** 2 > 1e-24 * l2.prod(axis=1))
-    coeff = fr.coefficients(geometry)  # (n, 3, 5)
-    flat = lam[_LEG_BLOCKS.ravel()[:, None], _LEG_BLOCKS.ravel()[None, :]]  # leg-block order
-    dmat = np.empty(coeff.shape[:1] + (3, 3))
-    for i in range(3):
-        m = (coeff[:, i, :] @ flat[5 * i:5 * i + 5, :]).reshape(-1, 3, 5)
-        dmat[:, i, :] = np.einsum('njq,njq->nj', m, coeff)
-    uinv = fr.uinv()
-    out[...] = uinv @ dmat @ uinv.transpose(0, 2, 1)
-    return np.zeros(pts.shape[0], dtype=bool)
-
-
 def principal_sigma(cov: Any) -> FloatArray:
     """Largest principal standard deviation sqrt(lambda_max) of (N,3,3) or (3,3) covariances, m."""
     arr = np.asarray(cov, dtype=float)
@@ -639,9 +531,14 @@ class KinematicsModel:
     Everything that depends only on the geometry and the parameter covariance (the
     validated Lambda_p, the joint offsets, the leg offsets, the per-leg constants of the
     explicit covariance formulas and of the 2x2 forward solve) is computed once here, so
-    that per sample only the position-dependent arithmetic remains. Results equal
-    :func:`~cmm_ros.core.kinematics.forward_masked` and :func:`output_covariance`
-    (same formulas, same singularity criterion) to rounding.
+    that per sample only the position-dependent arithmetic remains. :meth:`solve`,
+    :meth:`solve_into` and :meth:`covariance` run the module's single numpy writings of
+    each formula (:func:`~cmm_ros.core.kinematics._forward_into`, :func:`_diagonal_into`,
+    :func:`_full_terms`), which :func:`~cmm_ros.core.kinematics.forward_masked` and
+    :func:`output_covariance` use too (bit-identical results). :meth:`solve_one` is
+    the same formulas in Python floats for one message (numpy's per-call overhead
+    would dominate); test_kernel_equivalence proves it equal to the batched kernel
+    over the envelope (grid and hypothesis), and both equal to J Lambda_p J^T.
 
     Parameters
     ----------
@@ -681,7 +578,8 @@ class KinematicsModel:
         m00, m01 = 2.0 * (a2 - a1), 2.0 * (b2 - b1)
         m10, m11 = 2.0 * (a3 - a1), 2.0 * (b3 - b1)
         det = m00 * m11 - m01 * m10
-        # scalar forward constants (the same expression order as _forward_block)
+        # scalar forward constants: the formulas of kinematics._forward_into in Python
+        # floats (k2, k3 folded with s1, so equal to rounding: test_kernel_equivalence)
         self._fwd = (m00, m01, m10, m11, det, (a2 * a2 + b2 * b2) - s1,
                      (a3 * a3 + b3 * b3) - s1, (a1, a2, a3), (b1, b2, b3))
         self._off = tuple(float(v) for v in self.offset)
@@ -733,26 +631,9 @@ class KinematicsModel:
         singular : (N,) bool array
         """
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
-        n = pts.shape[0]
-        cov = np.empty((n, 3, 3))
-        bad = np.zeros(n, dtype=bool)
-        for s in range(0, n, _CHUNK):
-            e = min(s + _CHUNK, n)
-            with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-                if self.diagonal:
-                    bad[s:e] = _diagonal_covariance_chunk(pts[s:e], self._consts, self._var,
-                                                          cov[s:e])
-                else:
-                    xx, xy, xz, yy, yz, zz, bad[s:e] = _full_terms(pts[s:e], self._consts,
-                                                                   self.machine_cov)
-                    blk = cov[s:e]
-                    blk[:, 0, 0] = xx
-                    blk[:, 0, 1] = blk[:, 1, 0] = xy
-                    blk[:, 0, 2] = blk[:, 2, 0] = xz
-                    blk[:, 1, 1] = yy
-                    blk[:, 1, 2] = blk[:, 2, 1] = yz
-                    blk[:, 2, 2] = zz
-        return cov, bad
+        with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+            return _covariance(pts, self._consts, self._var,
+                               None if self.diagonal else self.machine_cov)
 
     def solve(self, legs: Any) -> tuple[FloatArray, FloatArray, NDArray[np.int8]]:
         """Points, covariances and a status code per sample, one vectorised call.
@@ -878,6 +759,9 @@ class KinematicsModel:
                   ) -> tuple[int, tuple[float, float, float],
                              tuple[float, float, float, float, float, float]]:
         """One sample with Python floats (no numpy call for a diagonal Lambda_p).
+
+        The formulas of :meth:`solve_into`, written for scalars; equal to it to
+        rounding (test/test_kernel_equivalence.py).
 
         Parameters
         ----------

@@ -161,11 +161,14 @@ def forward_ab(lengths: FloatArray, a: FloatArray, b: FloatArray) -> tuple[Float
     points = np.empty((n, 3))
     valid = np.empty(n, dtype=bool)
     per_sample = a.ndim == 2
-    # blocks small enough that the temporaries stay in cache (the loop is memory-bound)
+    # blocks small enough that the temporaries stay in cache (the loop is memory-bound),
+    # with one work space for all of them
+    work = np.empty((7, min(n, _CHUNK)))
+    okb = np.empty(work.shape[1], dtype=bool)
     for s in range(0, n, _CHUNK):
         e = min(s + _CHUNK, n)
         _forward_block(lengths[s:e], a[s:e] if per_sample else a, b[s:e] if per_sample else b,
-                       points[s:e], valid[s:e])
+                       points[s:e], valid[s:e], work, okb)
     return points, valid
 
 
@@ -174,31 +177,95 @@ _CHUNK = 8192
 
 
 def _forward_block(lengths: FloatArray, a: FloatArray, b: FloatArray, out: FloatArray,
-                   valid: BoolArray) -> None:
-    """The closed-form forward solution for one block, written into ``out`` and ``valid``."""
+                   valid: BoolArray, work: FloatArray | None = None,
+                   okb: BoolArray | None = None) -> None:
+    """:func:`_forward_into` for one block, written into ``out`` (n, 3) (NaN rows where
+    not ``valid``); ``work`` (7, >= n) and ``okb`` (>= n,) are optional work space."""
+    n = lengths.shape[0]
+    if work is None or okb is None:
+        work = np.empty((7, n))
+        okb = np.empty(n, dtype=bool)
+    w = work[:, :n]
+    _forward_into(lengths, a, b, w[0], w[1], w[2], valid, w[3:7], okb[:n])
+    out[:, 0] = w[0]
+    out[:, 1] = w[1]
+    out[:, 2] = w[2]
+    if not valid.all():
+        out[~valid] = np.nan
+
+
+def _forward_into(lengths: FloatArray, a: FloatArray, b: FloatArray, x: FloatArray,
+                  y: FloatArray, z: FloatArray, ok: BoolArray, scratch: FloatArray,
+                  okb: BoolArray) -> None:
+    """The one writing of the closed-form forward solution (module docstring), in place.
+
+    Parameters
+    ----------
+    lengths : (n, 3) float array, m
+        Physical leg lengths.
+    a, b : (3,) or (n, 3) float arrays, m
+        Planar joint offsets, shared or per sample.
+    x, y, z : (n,) float arrays, m
+        Receive the solution; ``z`` is 1.0 (a harmless placeholder) where not ``ok``.
+    ok : (n,) bool array
+        Receives False where the lengths admit no real solution with z > 0.
+    scratch : (4, n) float array; okb : (n,) bool array
+        Work space (no allocation per call: :class:`~cmm_ros.core.errormodel.KinematicsModel`
+        reuses it chunk after chunk).
+    """
+    mul, add, sub = np.multiply, np.add, np.subtract
+    t, u, r0, r1 = scratch[0], scratch[1], scratch[2], scratch[3]
+    rad = z  # the radicand is accumulated in z, then replaced by its square root
     a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
     b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2]
-    l1, l2, l3 = lengths[:, 0], lengths[:, 1], lengths[:, 2]
     s1 = a1 * a1 + b1 * b1
     m00, m01 = 2.0 * (a2 - a1), 2.0 * (b2 - b1)
     m10, m11 = 2.0 * (a3 - a1), 2.0 * (b3 - b1)
-    r0 = (l1 - l2) * (l1 + l2) + (a2 * a2 + b2 * b2) - s1
-    r1 = (l1 - l3) * (l1 + l3) + (a3 * a3 + b3 * b3) - s1
     det = m00 * m11 - m01 * m10
-    x = (r0 * m11 - m01 * r1) / det
-    y = (m00 * r1 - r0 * m10) / det
-    rad = np.zeros_like(x)
+    l1, l2, l3 = lengths[:, 0], lengths[:, 1], lengths[:, 2]
+    # r0 = (l1 - l2)(l1 + l2) + (a2^2 + b2^2) - s1, r1 likewise with leg 3
+    sub(l1, l2, out=t)
+    add(l1, l2, out=u)
+    mul(t, u, out=r0)
+    r0 += a2 * a2 + b2 * b2
+    r0 -= s1
+    sub(l1, l3, out=t)
+    add(l1, l3, out=u)
+    mul(t, u, out=r1)
+    r1 += a3 * a3 + b3 * b3
+    r1 -= s1
+    # Cramer's rule for the 2x2 system
+    mul(r0, m11, out=t)
+    mul(r1, m01, out=u)
+    sub(t, u, out=x)
+    x /= det
+    mul(r1, m00, out=t)
+    mul(r0, m10, out=u)
+    sub(t, u, out=y)
+    y /= det
+    # z^2: the mean of the three radicands
+    rad.fill(0.0)
     for li, ai, bi in ((l1, a1, b1), (l2, a2, b2), (l3, a3, b3)):
-        rad += li * li - (x - ai) ** 2 - (y - bi) ** 2
+        mul(li, li, out=t)
+        sub(x, ai, out=u)
+        mul(u, u, out=u)
+        t -= u
+        sub(y, bi, out=u)
+        mul(u, u, out=u)
+        t -= u
+        rad += t
     rad /= 3.0
     # finite check too: absurdly large inputs overflow the squares rather than fail loudly
-    ok = (rad > 0.0) & np.isfinite(rad) & np.isfinite(x) & np.isfinite(y)
-    valid[:] = ok
-    out[:, 0] = x
-    out[:, 1] = y
-    out[:, 2] = np.sqrt(np.where(ok, rad, 1.0))
-    if not ok.all():
-        out[~ok] = np.nan
+    np.greater(rad, 0.0, out=ok)
+    np.isfinite(rad, out=okb)
+    ok &= okb
+    np.isfinite(x, out=okb)
+    ok &= okb
+    np.isfinite(y, out=okb)
+    ok &= okb
+    np.sqrt(rad, out=z, where=ok)
+    np.logical_not(ok, out=okb)
+    z[okb] = 1.0
 
 
 def forward_masked(legs: Any, geometry: Geometry) -> tuple[FloatArray, BoolArray]:
