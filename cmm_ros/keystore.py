@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import escape
 
+from .wire import published_by, subscribed_by
+
 __all__ = ['Process', 'PROCESSES', 'KeystoreError', 'dds_topics', 'write_keystore',
            'ENCLAVE_PREFIX']
 
@@ -42,9 +44,6 @@ ENCLAVE_PREFIX = '/cmm'
 _COMMON_PUBLISH = ('rt/rosout', 'rt/parameter_events', 'ros_discovery_info')
 _COMMON_SUBSCRIBE = ('rt/parameter_events', 'ros_discovery_info')
 
-_BLOCKS = ('joint_states_block', 'probe/points_block')
-
-
 @dataclass(frozen=True)
 class Process:
     """One process of the stack: its node names and the topics (relative) it uses."""
@@ -54,35 +53,23 @@ class Process:
     subscribe: tuple[str, ...]
 
 
-#: The stack's topic table, per process (enclave name under ``/cmm``).
+def _process(*nodes: str) -> Process:
+    return Process(nodes, published_by(nodes), subscribed_by(nodes))
+
+
+#: The stack's processes (enclave name under ``/cmm``) and the topics they use, derived
+#: from the topic table :data:`cmm_ros.wire.TOPICS` (who publishes, who subscribes).
 PROCESSES: dict[str, Process] = {
-    'interferometer_node': Process(('interferometer_node',),
-                                   ('joint_states', 'joint_states_block', '/diagnostics'),
-                                   ('target/accepted',)),
-    'kinematics_node': Process(('kinematics_node',),
-                               ('probe/point', 'probe/pose', 'probe/points_block',
-                                '/diagnostics'),
-                               ('joint_states', 'joint_states_block')),
-    'workspace_guard_node': Process(('workspace_guard_node',),
-                                    ('target/accepted', 'target/rejected', '/diagnostics'),
-                                    ('target/request',)),
-    'session_recorder': Process(('session_recorder',), (),
-                                ('joint_states', 'probe/point', 'probe/pose', 'target/request',
-                                 'target/accepted', 'target/rejected', '/diagnostics',
-                                 *_BLOCKS)),
+    'interferometer_node': _process('interferometer_node'),
+    'kinematics_node': _process('kinematics_node'),
+    'workspace_guard_node': _process('workspace_guard_node'),
+    'session_recorder': _process('session_recorder'),
     # no command topic: a replay must not move the machine (bag_replay's default)
-    'bag_replay': Process(('bag_replay',),
-                          ('joint_states', 'probe/point', 'probe/pose', 'target/rejected',
-                           '/diagnostics', '/clock', *_BLOCKS), ()),
-    # `cmm session`: the whole stack, its scripted driver and the recorder in one process
-    'session': Process(('interferometer_node', 'kinematics_node', 'workspace_guard_node',
-                        'session_driver', 'session_recorder'),
-                       ('joint_states', 'joint_states_block', 'probe/point', 'probe/pose',
-                        'probe/points_block', 'target/request', 'target/accepted',
-                        'target/rejected', '/diagnostics'),
-                       ('joint_states', 'joint_states_block', 'probe/point', 'probe/pose',
-                        'probe/points_block', 'target/request', 'target/accepted',
-                        'target/rejected', '/diagnostics')),
+    'bag_replay': _process('bag_replay'),
+    # `cmm session`: the whole stack, its scripted driver, the recorder and (--viz) the
+    # viz node in one process
+    'session': _process('interferometer_node', 'kinematics_node', 'workspace_guard_node',
+                        'session_driver', 'session_recorder', 'viz_node'),
 }
 
 

@@ -162,7 +162,7 @@ def run_view(host: str, port: int, max_rate: float, duration: float | None,
     """``cmm view``: serve until Ctrl-C (or ``duration`` s); returns messages sent per topic."""
     import rclpy
 
-    from .nodes._executors import make_executor
+    from .nodes.executors import make_executor
     listener = _Listener()
     server = start_server(host, port, listener)
     context = rclpy.Context()

@@ -14,7 +14,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
 os.environ.setdefault('MPLBACKEND', 'Agg')
 # loopback-only DDS sockets for the in-process tests too (the executables do it themselves)
-from cmm_ros.nodes._network import apply_network_profile  # noqa: E402
+from cmm_ros.nodes.network import apply_network_profile  # noqa: E402
 
 apply_network_profile()
 

@@ -114,10 +114,10 @@ def test_cli_errors(capsys):
 def _write_session_bag(path, plan_file, seed):
     """A bag as a session records it: joint_states at 1 kHz while the platform moves
     through the plan, target/accepted on arrival requests, the plan in the metadata."""
-    from cmm_ros.bag import _cdr
     from cmm_ros.bag.writer import BagWriter
     from cmm_ros.core.artifact import load_plan
     from cmm_ros.core.simulator import measure_legs
+    from cmm_ros.wire import cdr
     plan = load_plan(plan_file)
     true = virtual_machine(NOMINAL, Tolerances(), seed)
     rng = np.random.default_rng([seed, STREAM_PROBING])
@@ -134,13 +134,13 @@ def _write_session_bag(path, plan_file, seed):
         now = t0
         prev = np.array([0.0, 0.0, 0.4])
         for pt, dwell in zip(plan.points, plan.dwell, strict=True):
-            w.write('/target/accepted', _cdr.encode_point_stamped([now], pt[None])[0], now)
+            w.write('/target/accepted', cdr.encode_point_stamped([now], pt[None])[0], now)
             n_move, n_dwell = int(move * rate), int(dwell * rate)
             f = np.clip(np.arange(n_move + n_dwell) / n_move, 0, 1)[:, None]
             pts = prev + f * (pt - prev)
             legs = measure_legs(pts, true, rng)
             stamps = now + (np.arange(len(pts)) + 1) * 10 ** 6
-            for s, row in zip(_cdr.encode_joint_state(stamps, ('leg_1', 'leg_2', 'leg_3'),
+            for s, row in zip(cdr.encode_joint_state(stamps, ('leg_1', 'leg_2', 'leg_3'),
                                                       legs, np.zeros_like(legs)),
                               stamps, strict=True):
                 w.write('/joint_states', s, int(row))

@@ -29,8 +29,8 @@ from test_nodes_inprocess import Harness  # noqa: E402
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.geometry import preset  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
-from cmm_ros.nodes._params import ParameterError, shared_specs  # noqa: E402
 from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
+from cmm_ros.nodes.params import ParameterError, shared_specs  # noqa: E402
 from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
 
 pytestmark = pytest.mark.ros

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from cmm_ros.bag import _cdr
 from cmm_ros.bag.reader import (
     BagReadError,
     bag_info,
@@ -19,6 +18,7 @@ from cmm_ros.bag.reader import (
 )
 from cmm_ros.bag.synthetic import write_synthetic_session
 from cmm_ros.bag.writer import BagWriter
+from cmm_ros.wire import cdr
 
 QOS = [{'history': 'keep_last', 'depth': 10, 'reliability': 'reliable',
         'durability': 'volatile'}]
@@ -140,10 +140,10 @@ def test_not_mcap_and_missing(tmp_path):
 def test_batch_decoding_is_fast():
     n = 50_000
     st = 10**18 + np.arange(n) * 10**6
-    datas = _cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'],
+    datas = cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'],
                                     np.full((n, 3), 0.4), np.zeros((n, 3)))
     t0 = time.perf_counter()
-    b = _cdr.decode_batch(datas, _cdr.parse_joint_state, {'position': 3})
+    b = cdr.decode_batch(datas, cdr.parse_joint_state, {'position': 3})
     dt = time.perf_counter() - t0
     np.testing.assert_array_equal(b.stamp_ns, st)
     assert dt < 1.0, f'{n} JointState decoded in {dt:.3f} s'

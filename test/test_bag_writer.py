@@ -9,10 +9,10 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from cmm_ros.bag import _cdr
 from cmm_ros.bag.qos import INFINITE_DURATION, QosError, dump_qos_profiles, parse_qos_profiles
 from cmm_ros.bag.schemas import SchemaError, message_definition, normalize_type, type_hash
 from cmm_ros.bag.writer import BagWriteError, BagWriter
+from cmm_ros.wire import cdr
 
 QOS = [{'history': 'unknown', 'depth': 0, 'reliability': 'reliable',
         'durability': 'volatile', 'deadline': INFINITE_DURATION,
@@ -59,7 +59,7 @@ def test_qos_yaml_round_trip_and_validation():
 
 def _write(path, n=50, **kw):
     st = 1_700_000_000 * 10**9 + np.arange(n) * 1_000_000
-    data = _cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'], np.full((n, 3), 0.4))
+    data = cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'], np.full((n, 3), 0.4))
     with BagWriter(path, session_config={'seed': 1, 'arr': np.arange(3)}, **kw) as w:
         w.add_topic('joint_states', 'sensor_msgs/msg/JointState', QOS)
         for s, d in zip(st.tolist(), data, strict=True):
@@ -156,17 +156,17 @@ def test_cdr_encoders_match_rclpy():
     from sensor_msgs.msg import JointState
     st = [1_700_000_000_123_456_789]
     js = rclpy_ser.deserialize_message(
-        _cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'], [[0.4, 0.41, 0.42]],
+        cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'], [[0.4, 0.41, 0.42]],
                                 [[0.0, 1e-3, 2e-3]])[0], JointState)
     assert (js.header.stamp.sec, js.header.stamp.nanosec) == (1_700_000_000, 123_456_789)
     assert list(js.name) == ['leg_1', 'leg_2', 'leg_3']
     assert list(js.position) == [0.4, 0.41, 0.42] and list(js.velocity) == [0.0, 1e-3, 2e-3]
-    p = rclpy_ser.deserialize_message(_cdr.encode_point_stamped(st, [[1.0, 2.0, 3.0]])[0],
+    p = rclpy_ser.deserialize_message(cdr.encode_point_stamped(st, [[1.0, 2.0, 3.0]])[0],
                                       PointStamped)
     assert (p.header.frame_id, p.point.x, p.point.z) == ('cmm_frame', 1.0, 3.0)
     cov = np.arange(9.0).reshape(1, 3, 3)
     q = rclpy_ser.deserialize_message(
-        _cdr.encode_pose_with_covariance_stamped(st, [[1.0, 2.0, 3.0]], cov)[0],
+        cdr.encode_pose_with_covariance_stamped(st, [[1.0, 2.0, 3.0]], cov)[0],
         PoseWithCovarianceStamped)
     full = np.array(q.pose.covariance).reshape(6, 6)
     np.testing.assert_array_equal(full[:3, :3], cov[0])

@@ -16,7 +16,7 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.errormodel import STATUS_NAMES, KinematicsModel, output_covariance  # noqa: E402
 from cmm_ros.core.kinematics import forward_masked, inverse  # noqa: E402
-from cmm_ros.nodes._batch import (  # noqa: E402
+from cmm_ros.nodes.batch import (  # noqa: E402
     LEG_FIELDS,
     BlockError,
     pack_block,
@@ -26,7 +26,7 @@ from cmm_ros.nodes._batch import (  # noqa: E402
     unpack_legs,
     unpack_probe,
 )
-from cmm_ros.nodes._messages import (  # noqa: E402
+from cmm_ros.nodes.messages import (  # noqa: E402
     ProbeEncoder,
     ns_to_stamp,
     point_stamped_xyz,

@@ -199,8 +199,8 @@ def _through_node(probe, legs: np.ndarray, namespace: str = ''):
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from sensor_msgs.msg import JointState
 
-    from cmm_ros.nodes._messages import covariance_from_pose, joint_state
-    from cmm_ros.nodes._qos import data_qos
+    from cmm_ros.nodes.messages import covariance_from_pose, joint_state
+    from cmm_ros.nodes.qos import data_qos
     node, spin = probe
     got: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 

@@ -25,7 +25,7 @@ from cmm_ros.bag.reader import BagReadError, Limits, bag_info, iter_messages
 from cmm_ros.bag.schemas import message_definition, type_hash
 from cmm_ros.bag.synthetic import write_synthetic_session
 from cmm_ros.bag.trust import UntrustedBag, check_topic
-from cmm_ros.core._yaml import YamlAliasError, read_yaml, safe_load_text
+from cmm_ros.core.yaml_io import YamlAliasError, read_yaml, safe_load_text
 
 JS = 'sensor_msgs/msg/JointState'
 SAMPLE = REPO / 'bags' / 'sample.mcap'
@@ -39,8 +39,8 @@ def _js_cdr(position: float = 0.1) -> bytes:
     """A JointState's CDR bytes (the stack's own encoder)."""
     import numpy as np
 
-    from cmm_ros.bag import _cdr
-    return _cdr.encode_joint_state(np.array([10**18]), ['leg_1', 'leg_2', 'leg_3'],
+    from cmm_ros.wire import cdr
+    return cdr.encode_joint_state(np.array([10**18]), ['leg_1', 'leg_2', 'leg_3'],
                                    np.full((1, 3), position), np.zeros((1, 3)))[0]
 
 

@@ -130,7 +130,7 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from geometry_msgs.msg import PointStamped
 
-    from cmm_ros.nodes._qos import command_qos, diagnostics_qos
+    from cmm_ros.nodes.qos import command_qos, diagnostics_qos
     node, spin = probe
     # no stamp check here: every request that reaches the guard is accepted
     guard = node_proc('workspace_guard_node', tmp_path, '-p', 'guard.max_request_age:=0.0')

@@ -46,7 +46,7 @@ pytest.importorskip('rclpy')
 from cmm_ros.bag.reader import bag_info, read_joint_states, read_probe_points  # noqa: E402
 from cmm_ros.core.config import load_config  # noqa: E402
 from cmm_ros.core.kinematics import forward  # noqa: E402
-from cmm_ros.nodes._network import ENV, PROFILE_ENVS  # noqa: E402
+from cmm_ros.nodes.network import ENV, PROFILE_ENVS  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiprocess, pytest.mark.slow]
 
@@ -188,7 +188,7 @@ _INTRUDER = r"""
 import json, sys, time
 opts = sys.argv[2:]
 if 'profile' in opts:  # a local participant of the stack's own kind
-    from cmm_ros.nodes._network import apply_network_profile
+    from cmm_ros.nodes.network import apply_network_profile
     apply_network_profile()
 import rclpy
 from geometry_msgs.msg import PointStamped

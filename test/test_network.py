@@ -1,7 +1,7 @@
 """Loopback means loopback (the shipped Fast DDS profile) and refused DDS security.
 
 The two-namespace tests (remote participant) are in test_netns.py; here: the mode
-logic of :mod:`cmm_ros.nodes._network`, the sockets of a real executable on this host
+logic of :mod:`cmm_ros.nodes.network`, the sockets of a real executable on this host
 (``ss -ulpn``), and the one-line refusal of an SROS2 enclave on the PyPI Fast DDS.
 """
 
@@ -16,8 +16,8 @@ import pytest
 from _faults import Proc, exe, node_proc
 from conftest import REPO, wait_for
 
-from cmm_ros.nodes._network import ENV, NetworkConfigError, apply_network_profile, loopback_profile
-from cmm_ros.nodes._security import fastdds_has_security, fastdds_library, security_requested
+from cmm_ros.nodes.network import ENV, NetworkConfigError, apply_network_profile, loopback_profile
+from cmm_ros.nodes.security import fastdds_has_security, fastdds_library, security_requested
 
 NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
 

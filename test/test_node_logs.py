@@ -15,9 +15,9 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from cmm_ros.nodes._messages import joint_state  # noqa: E402
-from cmm_ros.nodes._qos import command_qos, data_qos  # noqa: E402
 from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
+from cmm_ros.nodes.messages import joint_state  # noqa: E402
+from cmm_ros.nodes.qos import command_qos, data_qos  # noqa: E402
 from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
 
 pytestmark = pytest.mark.ros

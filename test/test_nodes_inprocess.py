@@ -20,9 +20,9 @@ from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.errormodel import output_covariance  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
 from cmm_ros.core.task import total_parameter_covariance  # noqa: E402
-from cmm_ros.nodes._messages import covariance_from_pose, joint_state  # noqa: E402
 from cmm_ros.nodes.interferometer_node import InterferometerNode  # noqa: E402
 from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
+from cmm_ros.nodes.messages import covariance_from_pose, joint_state  # noqa: E402
 from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -170,7 +170,7 @@ def test_block_mode_driver_to_kinematics(ros_context, harness_factory) -> None:
     """Batched mode: every sample of the driver's blocks comes out of kinematics once."""
     from sensor_msgs.msg import PointCloud2
 
-    from cmm_ros.nodes._batch import unpack_probe
+    from cmm_ros.nodes.batch import unpack_probe
 
     drv = InterferometerNode(context=ros_context, parameter_overrides=[
         Parameter('rate_hz', value=20000.0), Parameter('block.size', value=500),
@@ -328,7 +328,7 @@ def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness_f
 
 def test_batched_mode_publishes_the_total_and_updates_the_split(ros_context) -> None:
     from cmm_ros.core.task import random_covariance
-    from cmm_ros.nodes._batch import pack_legs, unpack_probe
+    from cmm_ros.nodes.batch import pack_legs, unpack_probe
     node = KinematicsNode(context=ros_context,
                           parameter_overrides=[Parameter('noise_sigma', value=3e-9)])
     try:

@@ -21,7 +21,7 @@ from cmm_ros.core.config import load_config  # noqa: E402
 from cmm_ros.core.errormodel import output_covariance  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
 from cmm_ros.core.task import total_parameter_covariance  # noqa: E402
-from cmm_ros.nodes._messages import covariance_from_pose, joint_state  # noqa: E402
+from cmm_ros.nodes.messages import covariance_from_pose, joint_state  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiprocess]
 

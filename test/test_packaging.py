@@ -58,7 +58,7 @@ def test_installed_executable_runs_from_the_install(install: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().startswith(str(site)), proc.stdout
     # and it finds the installed loopback profile (share/cmm_ros/config/fastdds)
-    proc = subprocess.run([sys.executable, '-c', 'from cmm_ros.nodes._network import '
+    proc = subprocess.run([sys.executable, '-c', 'from cmm_ros.nodes.network import '
                            'loopback_profile; print(loopback_profile())'],
                           capture_output=True, text=True, timeout=30,
                           env={k: v for k, v in env.items() if k != 'AMENT_PREFIX_PATH'},

@@ -8,9 +8,9 @@ rclpy = pytest.importorskip('rclpy')
 
 from rclpy.parameter import Parameter  # noqa: E402
 
-from cmm_ros.nodes._params import ParameterError  # noqa: E402
 from cmm_ros.nodes.interferometer_node import InterferometerNode  # noqa: E402
 from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
+from cmm_ros.nodes.params import ParameterError  # noqa: E402
 from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
 
 pytestmark = pytest.mark.ros

@@ -15,12 +15,12 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from cmm_ros.bag import _cdr  # noqa: E402
 from cmm_ros.bag.reader import iter_messages  # noqa: E402
 from cmm_ros.bag.reprocess import recompute  # noqa: E402
 from cmm_ros.bag.synthetic import write_synthetic_session  # noqa: E402
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.nodes.replay_node import BagReplay  # noqa: E402
+from cmm_ros.wire import cdr  # noqa: E402
 
 pytestmark = pytest.mark.ros
 N = 400  # samples at 1 kHz: 0.4 s of bag time
@@ -119,10 +119,10 @@ def test_loop_replays_twice_and_legs_reproduce_recorded_points(ros_context, bag)
     assert replay.loops_done >= 1
     assert got[N:2 * N] == got[:N]
     # the replayed legs give back the recorded probe points through the core kinematics
-    b = _cdr.decode_batch(got[:N], _cdr.parse_joint_state, {'position': 3})
+    b = cdr.decode_batch(got[:N], cdr.parse_joint_state, {'position': 3})
     res = recompute(b.stamp_ns, b.values['position'], CmmConfig())
-    recorded = _cdr.decode_batch([m.data for m in iter_messages(bag, '/probe/point')],
-                                 _cdr.parse_point_stamped, {'point': 3})
+    recorded = cdr.decode_batch([m.data for m in iter_messages(bag, '/probe/point')],
+                                 cdr.parse_point_stamped, {'point': 3})
     np.testing.assert_array_equal(res.point, recorded.values['point'])
     replay.destroy_node()
     sink.destroy_node()
@@ -155,9 +155,9 @@ def test_replayed_joint_states_into_fresh_kinematics_node_reproduce_points(ros_c
     replay.play()
     wait_for(lambda: len(got) >= N, 30.0, spin, 'kinematics_node outputs')
     ex.shutdown()
-    mine = _cdr.decode_batch(got, _cdr.parse_point_stamped, {'point': 3})
-    rec = _cdr.decode_batch([m.data for m in iter_messages(bag, '/probe/point')],
-                            _cdr.parse_point_stamped, {'point': 3})
+    mine = cdr.decode_batch(got, cdr.parse_point_stamped, {'point': 3})
+    rec = cdr.decode_batch([m.data for m in iter_messages(bag, '/probe/point')],
+                            cdr.parse_point_stamped, {'point': 3})
     np.testing.assert_array_equal(mine.stamp_ns, rec.stamp_ns)
     np.testing.assert_allclose(mine.values['point'], rec.values['point'], rtol=0, atol=1e-12)
     for n in (kin, sink, replay):
@@ -259,7 +259,7 @@ def test_loop_with_nothing_to_play_ends(ros_context, tmp_path) -> None:
     path = tmp_path / 'cmd.mcap'
     with BagWriter(path) as w:
         w.add_topic('/target/request', 'geometry_msgs/msg/PointStamped')
-        w.write('/target/request', _cdr.encode_point_stamped(
+        w.write('/target/request', cdr.encode_point_stamped(
             np.array([10**18]), np.array([[0.0, 0.0, 0.4]]))[0], 10**18, 10**18)
     replay = BagReplay(path, loop=True, autostart=False, context=ros_context)
     try:

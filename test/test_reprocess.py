@@ -8,7 +8,6 @@ import json
 import numpy as np
 import pytest
 
-from cmm_ros.bag import _cdr
 from cmm_ros.bag.reader import read_joint_states, read_probe_points, read_probe_poses
 from cmm_ros.bag.reprocess import recompute, reprocess_bag
 from cmm_ros.bag.synthetic import write_synthetic_session
@@ -17,6 +16,7 @@ from cmm_ros.cli import main as cmm
 from cmm_ros.core.config import CmmConfig, ConfigError
 from cmm_ros.core.geometry import preset
 from cmm_ros.core.kinematics import forward
+from cmm_ros.wire import cdr
 
 
 @pytest.fixture
@@ -105,7 +105,7 @@ def test_invalid_samples_and_missing_config(tmp_path):
     path = tmp_path / 'nocfg.mcap'
     with BagWriter(path) as w:
         w.add_topic('/joint_states', 'sensor_msgs/msg/JointState')
-        for s, d in zip(st.tolist(), _cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'],
+        for s, d in zip(st.tolist(), cdr.encode_joint_state(st, ['leg_1', 'leg_2', 'leg_3'],
                                                               legs), strict=True):
             w.write('/joint_states', d, s)
     with pytest.raises(ConfigError, match='--config'):

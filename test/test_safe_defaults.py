@@ -24,10 +24,10 @@ from test_nodes_inprocess import Harness  # noqa: E402
 from cmm_ros.bag.writer import BagWriteError  # noqa: E402
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
-from cmm_ros.nodes._batch import pack_legs  # noqa: E402
-from cmm_ros.nodes._messages import joint_state  # noqa: E402
+from cmm_ros.nodes.batch import pack_legs  # noqa: E402
 from cmm_ros.nodes.interferometer_node import InterferometerNode  # noqa: E402
 from cmm_ros.nodes.kinematics_node import KinematicsNode  # noqa: E402
+from cmm_ros.nodes.messages import joint_state  # noqa: E402
 from cmm_ros.nodes.recorder_node import SessionRecorder  # noqa: E402
 from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
 

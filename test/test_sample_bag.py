@@ -89,9 +89,9 @@ def test_replay_sample_into_fresh_kinematics_node_reproduces_recorded_points(ros
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-    from cmm_ros.bag import _cdr
     from cmm_ros.nodes.kinematics_node import KinematicsNode
     from cmm_ros.nodes.replay_node import BagReplay
+    from cmm_ros.wire import cdr
 
     recorded = read_probe_points(SAMPLE)
     kin = KinematicsNode(context=ros_context)
@@ -116,7 +116,7 @@ def test_replay_sample_into_fresh_kinematics_node_reproduces_recorded_points(ros
         ex.shutdown()
         for n in (kin, sink, replay):
             n.destroy_node()
-    mine = _cdr.decode_batch(got, _cdr.parse_point_stamped, {'point': 3})
+    mine = cdr.decode_batch(got, cdr.parse_point_stamped, {'point': 3})
     np.testing.assert_array_equal(mine.stamp_ns, recorded.stamp_ns)
     np.testing.assert_allclose(mine.values['point'], recorded.point, rtol=0, atol=1e-12)
 

@@ -1,8 +1,8 @@
-"""Loss counting from publication sequence numbers (cmm_ros.nodes._sequence), pure."""
+"""Loss counting from publication sequence numbers (cmm_ros.nodes.sequence), pure."""
 
 from __future__ import annotations
 
-from cmm_ros.nodes._sequence import SequenceGaps, sequence_number
+from cmm_ros.nodes.sequence import SequenceGaps, sequence_number
 
 
 def _info(seq):

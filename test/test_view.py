@@ -56,9 +56,9 @@ def test_websocket_client_decodes_the_scene(ros_context) -> None:
     from cmm_ros.core.config import CmmConfig
     from cmm_ros.core.errormodel import output_covariance
     from cmm_ros.core.viz import ellipsoid_covariance
-    from cmm_ros.nodes._executors import make_executor
-    from cmm_ros.nodes._messages import ns_to_stamp, pose_with_covariance
-    from cmm_ros.nodes._qos import data_qos
+    from cmm_ros.nodes.executors import make_executor
+    from cmm_ros.nodes.messages import ns_to_stamp, pose_with_covariance
+    from cmm_ros.nodes.qos import data_qos
     from cmm_ros.nodes.viz_node import VizNode
     from cmm_ros.view import FoxgloveBridge, _Listener, start_server
 

@@ -168,8 +168,8 @@ def test_viz_node_machine_latched_and_probe_ellipsoid(ros_context, probe) -> Non
 
     from cmm_ros.core.config import CmmConfig
     from cmm_ros.core.errormodel import output_covariance
-    from cmm_ros.nodes._messages import ns_to_stamp, pose_with_covariance
-    from cmm_ros.nodes._qos import command_qos, data_qos
+    from cmm_ros.nodes.messages import ns_to_stamp, pose_with_covariance
+    from cmm_ros.nodes.qos import command_qos, data_qos
     from cmm_ros.nodes.viz_node import VizNode, machine_qos, probe_qos
 
     node, spin_probe = probe
@@ -225,7 +225,7 @@ def test_viz_node_machine_latched_and_probe_ellipsoid(ros_context, probe) -> Non
         # a refused target is drawn in red where it was requested
         from diagnostic_msgs.msg import DiagnosticStatus
 
-        from cmm_ros.nodes import _diagnostics as diag
+        from cmm_ros.nodes import diagnostics as diag
         rej = node.create_publisher(DiagnosticStatus, 'target/rejected', command_qos())
         acc = node.create_publisher(PointStamped, 'target/accepted', command_qos())
         wait_for(lambda: rej.get_subscription_count() > 0 and acc.get_subscription_count() > 0,

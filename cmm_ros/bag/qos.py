@@ -30,7 +30,7 @@ from typing import Any
 
 import yaml
 
-from ..core._yaml import safe_load_text
+from ..core.yaml_io import safe_load_text
 
 __all__ = ['QosError', 'INFINITE_DURATION', 'profile_to_dict', 'dump_qos_profiles',
            'parse_qos_profiles', 'profile_from_dict', 'replay_profile']

@@ -7,7 +7,7 @@ complete chunk before the damage is used (``BagInfo.complete`` is then False and
 ``BagInfo.error`` says where reading stopped).
 
 ``JointState``, ``PointStamped`` and ``PoseWithCovarianceStamped`` payloads are
-decoded in batches with numpy (:mod:`._cdr`), not one Python object per message.
+decoded in batches with numpy (:mod:`cmm_ros.wire.cdr`), not one Python object per message.
 
 Hostile files: only regular files are opened (a FIFO or device is refused before any
 blocking open); chunks are decompressed here, not by ``mcap``, after checking their
@@ -39,8 +39,8 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from numpy.typing import NDArray
 
-from ..core._yaml import YamlAliasError, safe_load_text
-from . import _cdr
+from ..core.yaml_io import YamlAliasError, safe_load_text
+from ..wire import LEG_NAMES, cdr
 from .qos import QosError, parse_qos_profiles
 from .writer import ROSBAG2_METADATA_NAME, SESSION_METADATA_NAME
 
@@ -50,7 +50,6 @@ __all__ = ['Limits', 'DEFAULT_LIMITS', 'BagReadError', 'TopicInfo', 'BagInfo', '
            'read_probe_poses', 'LEG_NAMES']
 
 _MAGIC = b'\x89MCAP0\r\n'
-LEG_NAMES: tuple[str, str, str] = ('leg_1', 'leg_2', 'leg_3')
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -705,10 +704,10 @@ def _collect(path: str | os.PathLike[str], topic: str, expected_type: str, recov
 
 
 def _decode(path: Any, topic: str, datas: list[bytes], parse: Any, widths: dict[str, int],
-            select: Any = None) -> _cdr.Batch:
+            select: Any = None) -> cdr.Batch:
     try:
-        return _cdr.decode_batch(datas, parse, widths, select)
-    except _cdr.CdrError as exc:
+        return cdr.decode_batch(datas, parse, widths, select)
+    except cdr.CdrError as exc:
         raise BagReadError(f'{path}: topic {topic}: {exc}') from exc
 
 
@@ -725,10 +724,10 @@ def read_joint_states(path: str | os.PathLike[str], topic: str = '/joint_states'
                                  skipped)
     want = tuple(names)
 
-    def select(lay: _cdr.Layout, key: str) -> list[int | None]:
+    def select(lay: cdr.Layout, key: str) -> list[int | None]:
         return [lay.names.index(n) if n in lay.names else None for n in want]
 
-    b = _decode(path, topic, datas, _cdr.parse_joint_state,
+    b = _decode(path, topic, datas, cdr.parse_joint_state,
                 {'position': len(want), 'velocity': len(want)}, select)
     return JointStates(b.stamp_ns, logs, pubs, b.values['position'], b.values['velocity'], want)
 
@@ -739,7 +738,7 @@ def read_probe_points(path: str | os.PathLike[str], topic: str = '/probe/point',
     """Probe points of a recorded ``geometry_msgs/PointStamped`` topic."""
     datas, logs, _ = _collect(path, topic, 'geometry_msgs/msg/PointStamped', recover, limits,
                               skipped)
-    b = _decode(path, topic, datas, _cdr.parse_point_stamped, {'point': 3})
+    b = _decode(path, topic, datas, cdr.parse_point_stamped, {'point': 3})
     return ProbePoints(b.stamp_ns, logs, b.values['point'], [b.frame_ids[t] for t in b.template])
 
 
@@ -749,7 +748,7 @@ def read_probe_poses(path: str | os.PathLike[str], topic: str = '/probe/pose', *
     """Poses and covariances of a recorded ``PoseWithCovarianceStamped`` topic."""
     datas, logs, _ = _collect(path, topic, 'geometry_msgs/msg/PoseWithCovarianceStamped',
                               recover, limits, skipped)
-    b = _decode(path, topic, datas, _cdr.parse_pose_with_covariance_stamped,
+    b = _decode(path, topic, datas, cdr.parse_pose_with_covariance_stamped,
                 {'position': 3, 'orientation': 4, 'covariance': 36})
     n = len(datas)
     return ProbePoses(b.stamp_ns, logs, b.values['position'], b.values['orientation'],

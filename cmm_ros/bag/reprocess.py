@@ -26,7 +26,7 @@ from ..core.errormodel import jacobian, output_covariance
 from ..core.geometry import PARAMETER_NAMES, Geometry
 from ..core.kinematics import forward_masked
 from ..core.task import total_parameter_covariance
-from . import _cdr
+from ..wire import cdr
 
 __all__ = ['Reprocessed', 'Difference', 'recompute', 'compare_points', 'explain',
            'recorded_config', 'reprocess_bag', 'write_csv', 'write_mcap', 'ReprocessReport']
@@ -338,8 +338,8 @@ def write_mcap(path: str | os.PathLike[str], result: Reprocessed, *,
 
     v = result.valid
     stamps = result.stamp_ns[v]
-    points = _cdr.encode_point_stamped(stamps, result.point[v], frame_id)
-    poses = _cdr.encode_pose_with_covariance_stamped(stamps, result.point[v],
+    points = cdr.encode_point_stamped(stamps, result.point[v], frame_id)
+    poses = cdr.encode_pose_with_covariance_stamped(stamps, result.point[v],
                                                      result.covariance[v], frame_id)
     qos = [{'history': 'keep_last', 'depth': 1000, 'reliability': 'reliable',
             'durability': 'volatile'}]

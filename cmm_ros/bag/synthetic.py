@@ -19,7 +19,7 @@ import numpy as np
 from ..core.config import CmmConfig
 from ..core.errormodel import output_covariance
 from ..core.kinematics import forward, inverse
-from . import _cdr
+from ..wire import cdr
 from .writer import BagWriter, make_session_config
 
 __all__ = ['scan_points', 'write_synthetic_session']
@@ -57,9 +57,9 @@ def write_synthetic_session(path: str | os.PathLike[str], config: CmmConfig | No
     computed = forward(legs, cfg.geometry)
     cov = output_covariance(computed, cfg.geometry, cfg.parameter_covariance)
     stamps = start_ns + np.round(np.arange(n) * 1e9 / rate_hz).astype(np.int64)
-    js = _cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
-    pp = _cdr.encode_point_stamped(stamps, computed)
-    pose = _cdr.encode_pose_with_covariance_stamped(stamps, computed, cov)
+    js = cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
+    pp = cdr.encode_point_stamped(stamps, computed)
+    pose = cdr.encode_pose_with_covariance_stamped(stamps, computed, cov)
     session: dict[str, Any] = make_session_config(cfg, seed=seed, synthetic=True)
     with BagWriter(path, overwrite=overwrite, session_config=session,
                    chunk_size=chunk_size) as w:

@@ -22,7 +22,9 @@ import struct
 from collections.abc import Sequence
 from typing import Any
 
-from ..core.viz import BASE_FRAME, BASE_TO_CMM
+from ..core.viz import BASE_TO_CMM
+from ..wire import CMM_BASE as BASE_FRAME
+from ..wire import CMM_FRAME
 from .schemas import _SEPARATOR, find_interface_file, message_definition
 
 __all__ = ['TF_STATIC', 'TF_TYPE', 'TF_MESSAGE_MSG', 'Transform', 'encode_tf_message',
@@ -39,7 +41,7 @@ _NESTED_UNBOUNDED_SEQUENCE = 49  # rosidl FIELD_TYPE_NESTED_TYPE + 48
 Transform = tuple[int, str, str, Sequence[float], Sequence[float]]
 
 
-def static_transforms(stamp_ns: int, child: str = 'cmm_frame') -> list[Transform]:
+def static_transforms(stamp_ns: int, child: str = CMM_FRAME) -> list[Transform]:
     """The stack's static transforms: ``cmm_base`` (z up) -> ``cmm_frame`` (z down)."""
     t, q = BASE_TO_CMM
     return [(int(stamp_ns), BASE_FRAME, child, t, q)]

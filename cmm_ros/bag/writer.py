@@ -33,7 +33,7 @@ from typing import IO, Any
 import yaml
 from mcap.writer import CompressionType, Writer
 
-from ..core._yaml import NoAliasDumper
+from ..core.yaml_io import NoAliasDumper
 from .qos import dump_qos_profiles
 from .schemas import message_definition, normalize_type, type_hash
 

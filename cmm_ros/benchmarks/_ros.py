@@ -35,7 +35,7 @@ def ros_env() -> dict[str, str]:
 
 def make_executor(kind: str, context: Any) -> Any:
     """SingleThreadedExecutor, MultiThreadedExecutor (2 threads) or EventsExecutor."""
-    from ..nodes._executors import make_executor as _make
+    from ..nodes.executors import make_executor as _make
     if kind not in EXECUTORS:
         raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
     return _make(kind, context, num_threads=2 if kind == 'multi' else None)
@@ -46,7 +46,7 @@ def make_echo_node(context: Any, msg_type: Any, inp: str, outputs: Sequence[str]
     """A bare echo: subscribe ``inp`` and republish each message unchanged on ``outputs``."""
     from rclpy.node import Node
 
-    from ..nodes._qos import data_qos
+    from ..nodes.qos import data_qos
 
     class EchoNode(Node):
         def __init__(self) -> None:
@@ -74,7 +74,7 @@ class StampSink:
 
     def __init__(self, node: Any, msg_type: Any, topic: str, rate_hz: float,
                  depth: int = 1000, stamp_of: Callable[[Any], int] | None = None):
-        from ..nodes._qos import data_qos
+        from ..nodes.qos import data_qos
         self.rate_hz = rate_hz
         self.count = 0
         self.first_ns: int | None = None

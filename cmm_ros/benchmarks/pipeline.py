@@ -174,7 +174,7 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
                     published[0] = max(published[0], int(kv.value))
     from diagnostic_msgs.msg import DiagnosticArray
 
-    from ..nodes._qos import diagnostics_qos
+    from ..nodes.qos import diagnostics_qos
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, diagnostics_qos())
     try:
         ok = spin_until(ex, lambda: (node.count_subscribers('/joint_states_block') >= 2

@@ -66,13 +66,13 @@ def count_bag(path: Path, topic: str) -> dict[str, Any]:
 
 
 def _joint_state_bytes(n: int, rate: float, start_ns: int) -> tuple[list[bytes], np.ndarray]:
-    from ..bag import _cdr
     from ..bag.synthetic import scan_points
     from ..core.geometry import Geometry
     from ..core.kinematics import inverse
+    from ..wire import cdr
     stamps = start_ns + np.round(np.arange(n) * (1e9 / rate)).astype(np.int64)
     legs = inverse(scan_points(n), Geometry())
-    data = _cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
+    data = cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
     return list(data), stamps
 
 
@@ -84,7 +84,7 @@ def run_recorder(rate: float, duration: float, bag: Path, start_timeout: float =
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
-    from ..nodes._qos import data_qos
+    from ..nodes.qos import data_qos
 
     n = max(1, int(round(rate * duration)))
     datas, stamps = _joint_state_bytes(n, rate, time.time_ns())
@@ -140,7 +140,7 @@ def write_block_bag(path: Path, n: int, block: int = 10000, rate: float = 1e6) -
     from ..core.errormodel import KinematicsModel
     from ..core.geometry import Geometry
     from ..core.kinematics import inverse
-    from ..nodes._batch import pack_legs, pack_probe
+    from ..nodes.batch import pack_legs, pack_probe
     cfg = CmmConfig()
     model = KinematicsModel(cfg.geometry, cfg.parameter_covariance)
     start = 1_700_000_000 * 10**9
@@ -167,7 +167,7 @@ def run_replay(bag: Path, topic: str, type_name: str, samples_per_message: int,
     """Play ``topic`` of ``bag`` as fast as possible into a raw counting subscriber."""
     import rclpy
 
-    from ..nodes._qos import data_qos
+    from ..nodes.qos import data_qos
     from ..nodes.recorder_node import message_class
     from ..nodes.replay_node import BagReplay
     from ._ros import make_executor, spin_for
@@ -234,7 +234,7 @@ def run_offline(bag: Path, block_bag: Path, n: int, n_block: int, repeats: int
 
     from ..bag.reader import iter_messages, read_joint_states
     from ..bag.reprocess import reprocess_bag
-    from ..nodes._batch import unpack_probe
+    from ..nodes.batch import unpack_probe
 
     def baseline() -> np.ndarray:
         rows = []

@@ -53,8 +53,8 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from ..nodes._executors import make_executor
-    from ..nodes._messages import ProbeEncoder, ns_to_stamp, pose_with_covariance
+    from ..nodes.executors import make_executor
+    from ..nodes.messages import ProbeEncoder, ns_to_stamp, pose_with_covariance
     from ..nodes.viz_node import VizNode
 
     cfg = CmmConfig()

@@ -41,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cmm`` console script; returns the exit status."""
-    from ..nodes._network import NetworkConfigError, apply_network_profile
-    from ..nodes._security import SecurityUnavailable, check_security
+    from ..nodes.network import NetworkConfigError, apply_network_profile
+    from ..nodes.security import SecurityUnavailable, check_security
 
     parser = build_parser()
     args = parser.parse_args(argv)

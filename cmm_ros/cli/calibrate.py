@@ -23,7 +23,6 @@ import numpy as np
 import yaml
 
 from .._share import config_dir
-from ..core._yaml import read_yaml
 from ..core.acceptance import (
     DEFAULT_MPE_A,
     DEFAULT_MPE_K,
@@ -64,6 +63,7 @@ from ..core.calibration import (
 from ..core.config import CmmConfig, load_config, read_ros_parameters
 from ..core.geometry import Geometry, preset
 from ..core.simulator import PICOMETRE
+from ..core.yaml_io import read_yaml
 from ._common import CliError, add_config_arguments, add_output_arguments, config_from_args, emit
 from ._common import table as make_table
 

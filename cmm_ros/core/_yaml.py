@@ -1,70 +1,8 @@
-"""Reading a YAML file with errors that name the file (shared by the config loaders)."""
+"""Old name of :mod:`cmm_ros.core.yaml_io` (issue 15 made it public).
 
-from __future__ import annotations
+Kept only so that code written against the old name (cmm_ros/session.py until its split
+lands, branches in flight) still imports; new code imports :mod:`cmm_ros.core.yaml_io`.
+"""
 
-from pathlib import Path
-from typing import Any
-
-import yaml
-
-__all__ = ['read_yaml', 'safe_load_text', 'YamlAliasError', 'NoAliasDumper']
-
-
-class YamlAliasError(yaml.YAMLError):
-    """A YAML document that uses an alias (``*name``): refused.
-
-    Aliases let a few hundred bytes expand to gigabytes when the document is walked or
-    dumped (the "billion laughs"); none of the project's files need them, and the
-    project's own dumps never write them (:class:`NoAliasDumper`).
-    """
-
-
-class _NoAliasLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that refuses aliases at composition, before anything expands."""
-
-    def compose_node(self, parent: Any, index: Any) -> Any:
-        if self.check_event(yaml.AliasEvent):
-            event = self.peek_event()
-            mark = event.start_mark
-            raise YamlAliasError(f'YAML aliases are not accepted (alias *{event.anchor} at line '
-                                 f'{mark.line + 1}, column {mark.column + 1})')
-        return super().compose_node(parent, index)
-
-
-class NoAliasDumper(yaml.SafeDumper):
-    """``yaml.SafeDumper`` that writes repeated objects out instead of ``&id``/``*id``."""
-
-    def ignore_aliases(self, data: Any) -> bool:
-        return True
-
-
-def safe_load_text(text: str) -> Any:
-    """``yaml.safe_load`` without aliases (raises :class:`YamlAliasError` on one)."""
-    return yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
-
-
-def read_yaml(path: str | Path, what: str, error: type[Exception] = ValueError) -> Any:
-    """The parsed content of ``path``.
-
-    Parameters
-    ----------
-    path : path
-    what : str
-        What the file is, for the messages (``'parameters file'``, ``'plan'``...).
-    error : exception type
-        Raised as ``error('cannot read <what> <path>: <reason>')`` or
-        ``error('<what> <path> is not valid YAML: <parser message>')``.
-    """
-    path = Path(path)
-    if path.exists() and not path.is_file():  # a FIFO would block read_text() forever
-        raise error(f'cannot read {what} {path}: not a regular file')
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise error(f'cannot read {what} {path}: {exc.strerror}') from exc
-    try:
-        return safe_load_text(text)
-    except YamlAliasError as exc:
-        raise error(f'{what} {path} refused: {exc}') from None
-    except yaml.YAMLError as exc:
-        raise error(f'{what} {path} is not valid YAML: {exc}') from exc
+from .yaml_io import *  # noqa: F401,F403
+from .yaml_io import __all__  # noqa: F401

@@ -42,7 +42,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from ._yaml import read_yaml
+from .yaml_io import read_yaml
 
 __all__ = [
     'ArtifactError',

@@ -37,9 +37,9 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from ._yaml import read_yaml
 from .errormodel import validate_parameter_covariance
 from .geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
+from .yaml_io import read_yaml
 
 __all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
            'read_ros_parameters', 'parse_covariance']

@@ -15,7 +15,7 @@ samples. More than one second behind, the backlog is dropped and counted
 
 Batched mode (``block.size`` > 0): each wake publishes every complete block of
 ``block.size`` samples on ``joint_states_block`` (sensor_msgs/PointCloud2, fields
-t l1 l2 l3 valid, see ``_batch``), and every ``block.decimation``-th sample (0 = none)
+t l1 l2 l3 valid, see ``batch``), and every ``block.decimation``-th sample (0 = none)
 also as a JointState on ``joint_states``, so the per-sample topics stay available at
 ``rate_hz / block.decimation``. Up to 10 MHz is allowed in this mode (per-sample mode
 is limited to 10 kHz).
@@ -37,11 +37,11 @@ from ..core.config import CmmConfig
 from ..core.geometry import Geometry
 from ..core.guard import GuardLimits, WorkspaceGuard
 from ..core.simulator import PICOMETRE, BeamSettings, VirtualMachine, draw_true_geometry
-from . import _diagnostics as diag
-from ._batch import pack_legs
-from ._messages import joint_state, point_from_msg
-from ._params import NodeParameters, ParamSpec, geometry_specs
-from ._qos import DEFAULT_DEPTH, command_qos, data_qos
+from . import diagnostics as diag
+from .batch import pack_legs
+from .messages import joint_state, point_from_msg
+from .params import NodeParameters, ParamSpec, geometry_specs
+from .qos import DEFAULT_DEPTH, command_qos, data_qos
 
 __all__ = ['InterferometerNode', 'main', 'node_specs']
 

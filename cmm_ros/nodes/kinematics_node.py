@@ -35,13 +35,13 @@ rectangular convention by default) or, when set, the full 15 x 15
 the model's 9 x 9 form over (a_i, b_i, o_i), about 5 us per sample in ``solve_one``.
 
 Batched mode: ``joint_states_block`` (sensor_msgs/PointCloud2, fields t l1 l2 l3
-valid, see ``_batch``) is solved in one vectorised call (``KinematicsModel.solve``)
+valid, see ``batch``) is solved in one vectorised call (``KinematicsModel.solve``)
 and published on ``probe/points_block`` (t x y z cxx cxy cxz cyy cyz czz status);
 refused samples stay in the block with NaN values and their status code, and are
 counted by reason like per-sample refusals.
 
 Loss: samples missing from the driver's stream are counted from the stamp grid
-(``samples_missing``, :class:`._sequence.StampGrid`; the period is ``stream.rate_hz``
+(``samples_missing``, :class:`.sequence.StampGrid`; the period is ``stream.rate_hz``
 or learned from the stream), per-sample and batched.
 """
 
@@ -58,17 +58,17 @@ from sensor_msgs.msg import JointState, PointCloud2
 
 from ..core.errormodel import STATUS_NAMES, KinematicsModel, output_covariance, principal_sigma
 from ..core.task import random_covariance, total_parameter_covariance
-from . import _diagnostics as diag
-from ._batch import PROBE_FIELDS, BlockError, block_message, new_block, unpack_legs
-from ._messages import (
+from . import diagnostics as diag
+from .batch import PROBE_FIELDS, BlockError, block_message, new_block, unpack_legs
+from .messages import (
     CMM_FRAME,
     ProbeEncoder,
     SampleError,
     legs_tuple_from_joint_state,
 )
-from ._params import NodeParameters, ParamSpec
-from ._qos import DEFAULT_DEPTH, data_qos
-from ._sequence import StampGrid
+from .params import NodeParameters, ParamSpec
+from .qos import DEFAULT_DEPTH, data_qos
+from .sequence import StampGrid
 
 __all__ = ['KinematicsNode', 'main', 'node_specs', 'REFUSAL_REASONS']
 

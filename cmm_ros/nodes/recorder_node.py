@@ -20,7 +20,7 @@ metadata record.
 Loss: every message a publisher sent that never reached the recorder (its queue
 overflowed, the publisher's KEEP_LAST history overwrote it before it was acknowledged,
 the recorder was stopped) shows as a jump in that publisher's sequence numbers
-(:mod:`cmm_ros.nodes._sequence`). ``close()`` writes them in the ``cmm_ros.recording``
+(:mod:`cmm_ros.nodes.sequence`). ``close()`` writes them in the ``cmm_ros.recording``
 metadata record (``complete: false``, per topic ``lost``), and ``session_recorder``
 prints them on stdout and exits 1 ("partial"). Bound: a recorder that stops taking
 messages for longer than ``depth / rate`` (default depth 1000 = what the stack's
@@ -54,30 +54,22 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .. import wire
 from ..bag.qos import profile_to_dict
 from ..bag.schemas import normalize_type
 from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter
-from ._qos import DEFAULT_DEPTH
-from ._sequence import SequenceGaps, publisher_gids
+from ..wire import topic_types
+from .qos import DEFAULT_DEPTH
+from .sequence import SequenceGaps, publisher_gids
 
 __all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics']
 
-#: The stack's topics and their types (spec/stack.md).
-STACK_TOPIC_TYPES: dict[str, str] = {
-    'joint_states': 'sensor_msgs/msg/JointState',
-    'probe/point': 'geometry_msgs/msg/PointStamped',
-    'probe/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
-    'target/request': 'geometry_msgs/msg/PointStamped',
-    'target/accepted': 'geometry_msgs/msg/PointStamped',
-    'target/rejected': 'diagnostic_msgs/msg/DiagnosticStatus',
-    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-    'viz/machine': 'visualization_msgs/msg/MarkerArray',
-    'viz/probe': 'visualization_msgs/msg/MarkerArray',
-}
+#: The stack's recorded topics and their types (the table is :data:`cmm_ros.wire.TOPICS`).
+STACK_TOPIC_TYPES: dict[str, str] = topic_types()
 #: Latched topics (TRANSIENT_LOCAL publishers): subscribed TRANSIENT_LOCAL so that what
 #: was published before the recorder started is recorded too.
-LATCHED_TOPICS: frozenset[str] = frozenset({'viz/machine'})
+LATCHED_TOPICS: frozenset[str] = wire.LATCHED_TOPICS
 DEFAULT_TOPICS: tuple[str, ...] = tuple(STACK_TOPIC_TYPES)
 
 

@@ -46,12 +46,11 @@ from ..bag.qos import replay_profile
 from ..bag.reader import DEFAULT_LIMITS, BagReadError, Limits, bag_info, iter_messages
 from ..bag.tf import TF_TYPE
 from ..bag.trust import UntrustedBag, check_topic
+from ..wire import COMMAND_TOPICS
 from . import prepare_process
 
 __all__ = ['BagReplay', 'COMMAND_TOPICS', 'is_command_topic', 'trusted_message_class', 'main']
 
-#: Topics that move the machine (relative names; matched under any namespace).
-COMMAND_TOPICS = ('target/request', 'target/accepted')
 
 
 def is_command_topic(topic: str) -> bool:

@@ -35,9 +35,9 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core import viz
-from ._messages import CMM_FRAME, covariance_from_pose, ns_to_stamp, stamp_to_ns
-from ._params import NodeParameters, ParamSpec
-from ._qos import command_qos
+from .messages import CMM_FRAME, covariance_from_pose, ns_to_stamp, stamp_to_ns
+from .params import NodeParameters, ParamSpec
+from .qos import command_qos
 
 __all__ = ['VizNode', 'main', 'node_specs', 'COLOURS', 'machine_qos', 'probe_qos']
 

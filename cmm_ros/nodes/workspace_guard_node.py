@@ -19,7 +19,7 @@ Before them, the request's stamp (docs/nodes.md, "Request stamps"):
 
 Requests lost before the guard saw them (its queue overflowed, the sender's history
 overwrote them, the guard was stopped) are counted from the publishers' sequence
-numbers (``requests_dropped`` on ``/diagnostics``, :mod:`._sequence`): the guard
+numbers (``requests_dropped`` on ``/diagnostics``, :mod:`.sequence`): the guard
 polls ``target/request`` itself every ``POLL_PERIOD`` (5 ms) and takes each request
 with its message info, whatever executor spins it.
 """
@@ -38,11 +38,11 @@ from rclpy.node import Node
 
 from ..core.config import CmmConfig
 from ..core.guard import GuardLimits, WorkspaceGuard
-from . import _diagnostics as diag
-from ._messages import point_from_msg
-from ._params import NodeParameters, ParamSpec
-from ._qos import command_qos
-from ._sequence import SequenceGaps, publisher_gids
+from . import diagnostics as diag
+from .messages import point_from_msg
+from .params import NodeParameters, ParamSpec
+from .qos import command_qos
+from .sequence import SequenceGaps, publisher_gids
 
 __all__ = ['WorkspaceGuardNode', 'main', 'node_specs']
 

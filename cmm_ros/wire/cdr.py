@@ -10,6 +10,12 @@ become the template of the next round, so mixed layouts decode correctly too.
 
 Offsets in CDR are aligned relative to the end of the 4-byte encapsulation header;
 ``00 01`` is little-endian CDR, ``00 00`` big-endian.
+
+Encoding: the batched ``encode_*`` functions (bags: ``cmm reprocess``, the synthetic
+bag, tests) and :class:`ProbeEncoder` (one message at a time, the kinematics node's
+publish path) write the same bytes, the pose covariance laid out by
+:func:`cmm_ros.wire.full_covariance` / :func:`cmm_ros.wire.covariance_from_upper`
+(test_wire.py compares them byte for byte, test_bag_writer.py with rclpy).
 """
 
 from __future__ import annotations
@@ -21,9 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from . import CMM_FRAME, NS_PER_S, StampError, covariance_from_upper, full_covariance
+
 __all__ = ['CdrError', 'Layout', 'decode_batch', 'parse_joint_state', 'parse_point_stamped',
            'parse_pose_with_covariance_stamped', 'encode_point_stamped',
-           'encode_pose_with_covariance_stamped', 'encode_joint_state']
+           'encode_pose_with_covariance_stamped', 'encode_joint_state', 'ProbeEncoder']
 
 _CDR_LE = b'\x00\x01\x00\x00'
 _CDR_BE = b'\x00\x00\x00\x00'
@@ -253,10 +261,12 @@ def _stamps(stamps_ns: object, n: int) -> NDArray[np.int64]:
         raise ValueError(f'stamps_ns must have shape ({n},), got {s.shape}')
     if (s < 0).any():
         raise ValueError('stamps_ns must be >= 0 (ROS time since the epoch)')
+    if n and int(s.max()) // NS_PER_S >= 2**31:
+        raise StampError('stamps_ns beyond builtin_interfaces/Time (int32 sec)')
     return s
 
 
-def encode_point_stamped(stamps_ns: object, points: object, frame_id: str = 'cmm_frame'
+def encode_point_stamped(stamps_ns: object, points: object, frame_id: str = CMM_FRAME
                          ) -> list[bytes]:
     """CDR of geometry_msgs/PointStamped for (N,) stamps (ns) and (N, 3) points (m)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -264,21 +274,17 @@ def encode_point_stamped(stamps_ns: object, points: object, frame_id: str = 'cmm
 
 
 def encode_pose_with_covariance_stamped(stamps_ns: object, points: object, covariance: object,
-                                        frame_id: str = 'cmm_frame') -> list[bytes]:
+                                        frame_id: str = CMM_FRAME) -> list[bytes]:
     """CDR of PoseWithCovarianceStamped: (N, 3) positions, identity orientation, (N, 6, 6)
-    or (N, 3, 3) covariance (a 3x3 fills the top-left block, the rest zero)."""
+    or (N, 3, 3) covariance (a 3x3 is the position block, :func:`cmm_ros.wire.full_covariance`)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     cov = np.asarray(covariance, dtype=float)
     n = len(pts)
-    if cov.shape == (n, 3, 3):
-        full = np.zeros((n, 6, 6))
-        full[:, :3, :3] = cov
-        cov = full
-    if cov.shape != (n, 6, 6):
+    if cov.shape not in ((n, 6, 6), (n, 3, 3)):
         raise ValueError(f'covariance must have shape ({n}, 6, 6) or ({n}, 3, 3), '
                          f'got {cov.shape}')
     quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-    numeric = np.concatenate([pts, quat, cov.reshape(n, 36)], axis=1)
+    numeric = np.concatenate([pts, quat, full_covariance(cov)], axis=1)
     return _encode_rows(_stamps(stamps_ns, n), _header_bytes(frame_id), numeric)
 
 
@@ -321,3 +327,49 @@ def encode_joint_state(stamps_ns: object, names: Sequence[str], position: object
     if vel_off is not None:
         rows[:, vel_off:vel_off + 8 * j] = np.ascontiguousarray(vel, '<f8').view(np.uint8)
     return [r.tobytes() for r in rows]
+
+
+class ProbeEncoder:
+    """CDR bytes of ``probe/point`` and ``probe/pose`` one message at a time.
+
+    ``Publisher.publish(bytes)`` sends serialized bytes as they are (rcl's serialized
+    publish), which skips rclpy's Python -> C message conversion: with a subscriber in
+    the same process that conversion is most of the cost of a PoseWithCovarianceStamped
+    (~36 us of ~50 us here). The layout is XCDR1 little-endian as Fast DDS writes it
+    (encapsulation ``00 01 00 00``; Header = int32 sec, uint32 nanosec, string
+    frame_id with its NUL; doubles aligned to 8 from the start of the payload), the same
+    bytes as :func:`encode_point_stamped` / :func:`encode_pose_with_covariance_stamped`;
+    the tests check it byte for byte against those and against
+    ``rclpy.serialization.serialize_message``.
+
+    Parameters
+    ----------
+    frame_id : str
+    """
+
+    def __init__(self, frame_id: str = CMM_FRAME):
+        raw = frame_id.encode('utf-8') + b'\0'
+        pad = (-(12 + len(raw))) % 8
+        head = f'<4siiI{len(raw)}s{pad}x'
+        self._frame = raw
+        self._point = struct.Struct(head + '3d')
+        # pose: position (3), orientation (x, y, z, w), covariance (36)
+        self._pose = struct.Struct(head + '3d4d36d')
+        self._enc = _CDR_LE
+
+    def point(self, stamp_ns: int, x: float, y: float, z: float) -> bytes:
+        """Serialized geometry_msgs/PointStamped."""
+        sec, nsec = divmod(stamp_ns, NS_PER_S)
+        return self._point.pack(self._enc, sec, nsec, len(self._frame), self._frame, x, y, z)
+
+    def pose(self, stamp_ns: int, x: float, y: float, z: float,
+             cov: tuple[float, float, float, float, float, float]) -> bytes:
+        """Serialized geometry_msgs/PoseWithCovarianceStamped (identity orientation).
+
+        Parameters
+        ----------
+        cov : (xx, xy, xz, yy, yz, zz), m^2
+        """
+        sec, nsec = divmod(stamp_ns, NS_PER_S)
+        return self._pose.pack(self._enc, sec, nsec, len(self._frame), self._frame,
+                               x, y, z, 0.0, 0.0, 0.0, 1.0, *covariance_from_upper(cov))

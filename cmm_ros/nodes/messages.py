@@ -1,12 +1,13 @@
 """Message <-> numpy conversions (no validation of physics here, only of structure).
 
-Stamps are handled as integer nanoseconds so that ordering checks are exact.
+Stamps are handled as integer nanoseconds so that ordering checks are exact. The
+conventions (frame, leg names, covariance layout, stamps) are :mod:`cmm_ros.wire`, the
+byte-level encoder :class:`cmm_ros.wire.cdr.ProbeEncoder` (re-exported here).
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from typing import Any
 
 import numpy as np
@@ -15,20 +16,23 @@ from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 
+from ..wire import (
+    CMM_FRAME,
+    LEG_NAMES,
+    NS_PER_S,
+    ORIENTATION_VARIANCE,
+    covariance_from_upper,
+    full_covariance,
+    position_covariance,
+    split_ns,
+)
+from ..wire.cdr import ProbeEncoder
+
 __all__ = ['CMM_FRAME', 'LEG_NAMES', 'SampleError', 'stamp_to_ns', 'ns_to_stamp',
            'joint_state', 'legs_from_joint_state', 'point_stamped', 'point_from_msg',
            'pose_with_covariance', 'covariance_from_pose', 'ORIENTATION_VARIANCE',
            'legs_tuple_from_joint_state', 'point_stamped_xyz', 'pose_with_covariance_upper',
            'ProbeEncoder']
-
-CMM_FRAME = 'cmm_frame'
-LEG_NAMES: tuple[str, str, str] = ('leg_1', 'leg_2', 'leg_3')
-
-#: Variance written on the diagonal of the orientation block (rows/cols 3..5) of the
-#: 6x6 pose covariance. The platform cannot rotate, so its orientation is the identity
-#: by construction, not an estimate: the block and the position/orientation cross
-#: terms are exactly zero (docs/nodes.md, "Covariance convention").
-ORIENTATION_VARIANCE = 0.0
 
 
 class SampleError(ValueError):
@@ -41,13 +45,13 @@ class SampleError(ValueError):
 
 
 def stamp_to_ns(stamp: Time) -> int:
-    """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    """builtin_interfaces/Time -> integer nanoseconds (nanosec taken as it is)."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
 
 
 def ns_to_stamp(ns: int) -> Time:
     """Integer nanoseconds -> builtin_interfaces/Time."""
-    sec, nsec = divmod(int(ns), 1_000_000_000)
+    sec, nsec = split_ns(ns)
     return Time(sec=sec, nanosec=nsec)
 
 
@@ -122,7 +126,7 @@ def legs_tuple_from_joint_state(msg: JointState) -> tuple[float, float, float, i
         raise SampleError('wrong_length', f'{len(pos)} positions, expected 3')
     st = msg.header.stamp
     return (float(pos[order[0]]), float(pos[order[1]]), float(pos[order[2]]),
-            st.sec * 1_000_000_000 + st.nanosec)
+            st.sec * NS_PER_S + st.nanosec)
 
 
 def point_stamped_xyz(stamp: Time, frame_id: str, x: float, y: float, z: float
@@ -158,11 +162,7 @@ def pose_with_covariance_upper(stamp: Time, frame_id: str, x: float, y: float, z
     p.y = y
     p.z = z
     pose.pose.orientation.w = 1.0
-    xx, xy, xz, yy, yz, zz = cov
-    o = ORIENTATION_VARIANCE
-    pose.covariance = np.array((xx, xy, xz, 0.0, 0.0, 0.0, xy, yy, yz, 0.0, 0.0, 0.0,
-                                xz, yz, zz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, o, 0.0, 0.0,
-                                0.0, 0.0, 0.0, 0.0, o, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, o))
+    pose.covariance = np.array(covariance_from_upper(cov))
     return msg
 
 
@@ -195,63 +195,11 @@ def pose_with_covariance(stamp: Time, frame_id: str, xyz: Any,
     p = msg.pose.pose.position
     p.x, p.y, p.z = (float(v) for v in xyz)
     msg.pose.pose.orientation.w = 1.0
-    full = np.zeros((6, 6))
-    full[:3, :3] = cov
-    full[3, 3] = full[4, 4] = full[5, 5] = ORIENTATION_VARIANCE
-    msg.pose.covariance = full.reshape(36)
+    msg.pose.covariance = full_covariance(cov)
     return msg
 
 
 def covariance_from_pose(msg: PoseWithCovarianceStamped) -> NDArray[np.float64]:
     """(3, 3) position covariance (m^2) from the 6x6 row-major block."""
-    return np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)[:3, :3].copy()
+    return position_covariance(msg.pose.covariance)
 
-
-class ProbeEncoder:
-    """CDR bytes of ``probe/point`` and ``probe/pose`` without building Python messages.
-
-    ``Publisher.publish(bytes)`` sends serialized bytes as they are (rcl's serialized
-    publish), which skips rclpy's Python -> C message conversion: with a subscriber in
-    the same process that conversion is most of the cost of a PoseWithCovarianceStamped
-    (~36 us of ~50 us here). The layout is XCDR1 little-endian as Fast DDS writes it
-    (encapsulation ``00 01 00 00``; Header = int32 sec, uint32 nanosec, string
-    frame_id with its NUL; doubles aligned to 8 from the start of the payload); the
-    tests check it byte for byte against ``rclpy.serialization.serialize_message``.
-
-    Parameters
-    ----------
-    frame_id : str
-    """
-
-    def __init__(self, frame_id: str):
-        raw = frame_id.encode('utf-8') + b'\0'
-        pad = (-(12 + len(raw))) % 8
-        head = f'<4siiI{len(raw)}s{pad}x'
-        self._frame = raw
-        self._point = struct.Struct(head + '3d')
-        # pose: position (3), orientation (x, y, z, w), covariance (36)
-        self._pose = struct.Struct(head + '3d4d36d')
-        self._enc = b'\x00\x01\x00\x00'
-        o = ORIENTATION_VARIANCE
-        self._rot = (0.0, 0.0, 0.0, o, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, o, 0.0,
-                     0.0, 0.0, 0.0, 0.0, 0.0, o)
-
-    def point(self, stamp_ns: int, x: float, y: float, z: float) -> bytes:
-        """Serialized geometry_msgs/PointStamped."""
-        sec, nsec = divmod(stamp_ns, 1_000_000_000)
-        return self._point.pack(self._enc, sec, nsec, len(self._frame), self._frame, x, y, z)
-
-    def pose(self, stamp_ns: int, x: float, y: float, z: float,
-             cov: tuple[float, float, float, float, float, float]) -> bytes:
-        """Serialized geometry_msgs/PoseWithCovarianceStamped (identity orientation).
-
-        Parameters
-        ----------
-        cov : (xx, xy, xz, yy, yz, zz), m^2
-        """
-        sec, nsec = divmod(stamp_ns, 1_000_000_000)
-        xx, xy, xz, yy, yz, zz = cov
-        return self._pose.pack(self._enc, sec, nsec, len(self._frame), self._frame,
-                               x, y, z, 0.0, 0.0, 0.0, 1.0,
-                               xx, xy, xz, 0.0, 0.0, 0.0, xy, yy, yz, 0.0, 0.0, 0.0,
-                               xz, yz, zz, 0.0, 0.0, 0.0, *self._rot)

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from sensor_msgs.msg import PointCloud2, PointField
 
-from ._messages import ns_to_stamp, stamp_to_ns
+from .messages import ns_to_stamp, stamp_to_ns
 
 __all__ = ['LEG_FIELDS', 'PROBE_FIELDS', 'BlockError', 'pack_block', 'unpack_block',
            'new_block', 'block_message',

@@ -16,7 +16,7 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
-from ._qos import diagnostics_qos
+from .qos import diagnostics_qos
 
 __all__ = ['OK', 'WARN', 'ERROR', 'STALE', 'Diagnostics', 'key_values', 'status']
 
