@@ -50,7 +50,7 @@ from typing import Any
 
 import rclpy
 from rclpy.exceptions import InvalidTopicNameException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -60,7 +60,9 @@ from ..bag.schemas import normalize_type
 from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter
 from ..wire import topic_types
+from .executors import make_executor
 from .qos import DEFAULT_DEPTH
+from .rclpy_adapter import MESSAGE_INFO_EXECUTOR, AdapterError, QueuedTaker
 from .sequence import SequenceGaps, publisher_gids
 
 __all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics']
@@ -158,12 +160,12 @@ class SessionRecorder(Node):
         # the z-up base frame of the viewers (REP 103/105): /tf_static in every bag
         write_static_transforms(self.writer, time.time_ns())
         self._subs: dict[str, Any] = {}
+        self._takers: dict[str, QueuedTaker] = {}
         self._types: dict[str, str] = {}
         self._pending: set[str] = set()
         #: Loss per fully qualified topic, from the publishers' sequence numbers.
         self.gaps: dict[str, SequenceGaps] = {}
         self._closed = False
-        self._drain_ok = True
         #: Why recording stopped early (disk full, I/O error), else None.
         self.error: str | None = None
         for full, type_name in resolved.items():
@@ -198,6 +200,7 @@ class SessionRecorder(Node):
         if any(topic == self.resolve_topic_name(t) for t in LATCHED_TOPICS):
             qos.durability = DurabilityPolicy.TRANSIENT_LOCAL
         self._subs[topic] = self.create_subscription(cls, topic, callback, qos, raw=True)
+        self._takers[topic] = QueuedTaker(self._subs[topic])  # AdapterError if rclpy changed
 
     def _on_timer(self) -> None:
         if self._closed:
@@ -234,24 +237,20 @@ class SessionRecorder(Node):
         rclpy's executor has a large per-callback overhead; at 3 x 1 kHz on a busy machine
         the recorder fell behind and the publishers' KEEP_LAST history overwrote
         unacknowledged samples (15 % lost in one 30 s run, docs/recording.md). Taking
-        queued messages directly (the same ``take_message`` call the executor makes)
-        keeps up. Falls back silently when
-        the rclpy internals differ.
+        queued messages directly (:class:`.rclpy_adapter.QueuedTaker`, the same
+        ``take_message`` call the executor makes) keeps up; it raises
+        :class:`.rclpy_adapter.AdapterError` if the rclpy internals differ.
         """
-        sub = self._subs.get(topic)
-        if sub is None or not self._drain_ok:
+        taker = self._takers.get(topic)
+        if taker is None or topic not in self._subs:
             return
-        try:
-            for _ in range(limit):
-                if self._closed:  # stopped (write error) while draining
-                    return
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, True)
-                if taken is None:
-                    return
-                self._on_message(topic, taken[0], taken[1])
-        except (AttributeError, TypeError, IndexError):
-            self._drain_ok = False
+        for _ in range(limit):
+            if self._closed:  # stopped (write error) while draining
+                return
+            taken = taker.take()
+            if taken is None:
+                return
+            self._on_message(topic, taken[0], taken[1])
 
     def _on_message(self, topic: str, data: bytes, info: Any) -> None:
         if self._closed:
@@ -307,6 +306,7 @@ class SessionRecorder(Node):
             for sub in self._subs.values():
                 self.destroy_subscription(sub)
             self._subs.clear()
+            self._takers.clear()
             try:
                 # the writer (cmm_ros/bag) has no public call for extra records yet
                 self.writer._writer.add_metadata('cmm_ros.recording', self.loss_record())
@@ -401,11 +401,11 @@ def main(args: Sequence[str] | None = None) -> int:
         node = SessionRecorder(opts.path, opts.topics, session, depth=opts.depth,
                                flush_period=opts.flush_period, overwrite=opts.overwrite,
                                compression=opts.compression)
-        executor = SingleThreadedExecutor()
+        executor = make_executor(MESSAGE_INFO_EXECUTOR)  # message-info callbacks
         executor.add_node(node)
         while rclpy.ok() and node.error is None:  # a write error ends the recording
             executor.spin_once(timeout_sec=0.1)
-    except (FileExistsError, BagWriteError, ValueError, OSError) as exc:
+    except (FileExistsError, BagWriteError, ValueError, OSError, AdapterError) as exc:
         print(f'session_recorder: error: {exc}', file=sys.stderr)
         return 2
     except InvalidTopicNameException as exc:
