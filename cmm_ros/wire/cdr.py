@@ -356,6 +356,7 @@ class ProbeEncoder:
         # pose: position (3), orientation (x, y, z, w), covariance (36)
         self._pose = struct.Struct(head + '3d4d36d')
         self._enc = _CDR_LE
+        self._rot = covariance_from_upper((0.0,) * 6)[18:]   # orientation rows 3..5
 
     def point(self, stamp_ns: int, x: float, y: float, z: float) -> bytes:
         """Serialized geometry_msgs/PointStamped."""
@@ -371,5 +372,10 @@ class ProbeEncoder:
         cov : (xx, xy, xz, yy, yz, zz), m^2
         """
         sec, nsec = divmod(stamp_ns, NS_PER_S)
+        xx, xy, xz, yy, yz, zz = cov
+        # covariance_from_upper(cov) written out: the call and the tuple it builds cost
+        # ~0.3 us per message (30 % of this method); test_wire.py checks the bytes equal
         return self._pose.pack(self._enc, sec, nsec, len(self._frame), self._frame,
-                               x, y, z, 0.0, 0.0, 0.0, 1.0, *covariance_from_upper(cov))
+                               x, y, z, 0.0, 0.0, 0.0, 1.0,
+                               xx, xy, xz, 0.0, 0.0, 0.0, xy, yy, yz, 0.0, 0.0, 0.0,
+                               xz, yz, zz, 0.0, 0.0, 0.0, *self._rot)
