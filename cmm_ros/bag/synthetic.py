@@ -20,7 +20,7 @@ import numpy as np
 
 from ..core.config import CmmConfig
 from ..core.kinematics import inverse
-from . import _cdr
+from ..wire import cdr
 from .reprocess import recompute
 from .writer import BagWriter, make_session_config
 
@@ -59,10 +59,10 @@ def write_synthetic_session(path: str | os.PathLike[str], config: CmmConfig | No
     stamps = start_ns + np.round(np.arange(n) * 1e9 / rate_hz).astype(np.int64)
     out = recompute(stamps, legs, cfg)
     ok = out.valid
-    js = _cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
-    pp = _cdr.encode_point_stamped(stamps[ok], out.point[ok])
-    pose = _cdr.encode_pose_with_covariance_stamped(stamps[ok], out.point[ok],
-                                                    out.covariance[ok])
+    js = cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs, np.zeros((n, 3)))
+    pp = cdr.encode_point_stamped(stamps[ok], out.point[ok])
+    pose = cdr.encode_pose_with_covariance_stamped(stamps[ok], out.point[ok],
+                                                   out.covariance[ok])
     published = np.cumsum(ok) - 1  # index into pp / pose of sample i (when ok[i])
     session: dict[str, Any] = make_session_config(cfg, seed=seed, synthetic=True)
     with BagWriter(path, overwrite=overwrite, session_config=session,

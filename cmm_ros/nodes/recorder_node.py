@@ -20,7 +20,7 @@ metadata record.
 Loss: every message a publisher sent that never reached the recorder (its queue
 overflowed, the publisher's KEEP_LAST history overwrote it before it was acknowledged,
 the recorder was stopped) shows as a jump in that publisher's sequence numbers
-(:mod:`cmm_ros.nodes._sequence`). ``close()`` writes them in the ``cmm_ros.recording``
+(:mod:`cmm_ros.nodes.sequence`). ``close()`` writes them in the ``cmm_ros.recording``
 metadata record (``complete: false``, per topic ``lost``), and ``session_recorder``
 prints them on stdout and exits 1 ("partial"). Bound: a recorder that stops taking
 messages for longer than ``depth / rate`` (default depth 1000 = what the stack's
@@ -50,34 +50,28 @@ from typing import Any
 
 import rclpy
 from rclpy.exceptions import InvalidTopicNameException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .. import wire
 from ..bag.qos import profile_to_dict
 from ..bag.schemas import normalize_type
 from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter
-from ._qos import DEFAULT_DEPTH
-from ._sequence import SequenceGaps, publisher_gids
+from ..wire import topic_types
+from .executors import make_executor
+from .qos import DEFAULT_DEPTH
+from .rclpy_adapter import MESSAGE_INFO_EXECUTOR, AdapterError, QueuedTaker
+from .sequence import SequenceGaps, publisher_gids
 
 __all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics']
 
-#: The stack's topics and their types (spec/stack.md).
-STACK_TOPIC_TYPES: dict[str, str] = {
-    'joint_states': 'sensor_msgs/msg/JointState',
-    'probe/point': 'geometry_msgs/msg/PointStamped',
-    'probe/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
-    'target/request': 'geometry_msgs/msg/PointStamped',
-    'target/accepted': 'geometry_msgs/msg/PointStamped',
-    'target/rejected': 'diagnostic_msgs/msg/DiagnosticStatus',
-    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-    'viz/machine': 'visualization_msgs/msg/MarkerArray',
-    'viz/probe': 'visualization_msgs/msg/MarkerArray',
-}
+#: The stack's recorded topics and their types (the table is :data:`cmm_ros.wire.TOPICS`).
+STACK_TOPIC_TYPES: dict[str, str] = topic_types()
 #: Latched topics (TRANSIENT_LOCAL publishers): subscribed TRANSIENT_LOCAL so that what
 #: was published before the recorder started is recorded too.
-LATCHED_TOPICS: frozenset[str] = frozenset({'viz/machine'})
+LATCHED_TOPICS: frozenset[str] = wire.LATCHED_TOPICS
 DEFAULT_TOPICS: tuple[str, ...] = tuple(STACK_TOPIC_TYPES)
 
 
@@ -166,12 +160,12 @@ class SessionRecorder(Node):
         # the z-up base frame of the viewers (REP 103/105): /tf_static in every bag
         write_static_transforms(self.writer, time.time_ns())
         self._subs: dict[str, Any] = {}
+        self._takers: dict[str, QueuedTaker] = {}
         self._types: dict[str, str] = {}
         self._pending: set[str] = set()
         #: Loss per fully qualified topic, from the publishers' sequence numbers.
         self.gaps: dict[str, SequenceGaps] = {}
         self._closed = False
-        self._drain_ok = True
         #: Why recording stopped early (disk full, I/O error), else None.
         self.error: str | None = None
         for full, type_name in resolved.items():
@@ -209,6 +203,7 @@ class SessionRecorder(Node):
         # annotation only admits Callable[[msg], None]
         self._subs[topic] = self.create_subscription(
             cls, topic, callback, qos, raw=True)  # type: ignore[arg-type]
+        self._takers[topic] = QueuedTaker(self._subs[topic])  # AdapterError if rclpy changed
 
     def _on_timer(self) -> None:
         if self._closed:
@@ -245,24 +240,20 @@ class SessionRecorder(Node):
         rclpy's executor has a large per-callback overhead; at 3 x 1 kHz on a busy machine
         the recorder fell behind and the publishers' KEEP_LAST history overwrote
         unacknowledged samples (15 % lost in one 30 s run, docs/recording.md). Taking
-        queued messages directly (the same ``take_message`` call the executor makes)
-        keeps up. Falls back silently when
-        the rclpy internals differ.
+        queued messages directly (:class:`.rclpy_adapter.QueuedTaker`, the same
+        ``take_message`` call the executor makes) keeps up; it raises
+        :class:`.rclpy_adapter.AdapterError` if the rclpy internals differ.
         """
-        sub = self._subs.get(topic)
-        if sub is None or not self._drain_ok:
+        taker = self._takers.get(topic)
+        if taker is None or topic not in self._subs:
             return
-        try:
-            for _ in range(limit):
-                if self._closed:  # stopped (write error) while draining
-                    return
-                with sub.handle:
-                    taken = sub.handle.take_message(sub.msg_type, True)
-                if taken is None:
-                    return
-                self._on_message(topic, taken[0], taken[1])
-        except (AttributeError, TypeError, IndexError):
-            self._drain_ok = False
+        for _ in range(limit):
+            if self._closed:  # stopped (write error) while draining
+                return
+            taken = taker.take()
+            if taken is None:
+                return
+            self._on_message(topic, taken[0], taken[1])
 
     def _on_message(self, topic: str, data: bytes, info: Any) -> None:
         if self._closed:
@@ -318,6 +309,7 @@ class SessionRecorder(Node):
             for sub in self._subs.values():
                 self.destroy_subscription(sub)
             self._subs.clear()
+            self._takers.clear()
             try:
                 # the writer (cmm_ros/bag) has no public call for extra records yet
                 self.writer._writer.add_metadata('cmm_ros.recording', self.loss_record())
@@ -412,11 +404,11 @@ def main(args: Sequence[str] | None = None) -> int:
         node = SessionRecorder(opts.path, opts.topics, session, depth=opts.depth,
                                flush_period=opts.flush_period, overwrite=opts.overwrite,
                                compression=opts.compression)
-        executor = SingleThreadedExecutor()
+        executor = make_executor(MESSAGE_INFO_EXECUTOR)  # message-info callbacks
         executor.add_node(node)
         while rclpy.ok() and node.error is None:  # a write error ends the recording
             executor.spin_once(timeout_sec=0.1)
-    except (FileExistsError, BagWriteError, ValueError, OSError) as exc:
+    except (FileExistsError, BagWriteError, ValueError, OSError, AdapterError) as exc:
         print(f'session_recorder: error: {exc}', file=sys.stderr)
         return 2
     except InvalidTopicNameException as exc:
