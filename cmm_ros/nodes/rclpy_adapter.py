@@ -120,7 +120,8 @@ class SideExecutor:
         self.executor.add_node(node)
 
     def start(self) -> None:
-        self._thread.start()
+        if not self._thread.is_alive():
+            self._thread.start()
 
     def _run(self) -> None:
         while not self._stop.is_set() and self.executor.context.ok():

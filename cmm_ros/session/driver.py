@@ -88,7 +88,7 @@ class SessionDriver(Node):
         from diagnostic_msgs.msg import DiagnosticStatus
         from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 
-        from ..nodes._qos import command_qos, data_qos
+        from ..nodes.qos import command_qos, data_qos
         super().__init__(node_name, **kwargs)
         self.plan = list(plan)
         self.states = [TargetState.PENDING] * len(self.plan)
@@ -117,7 +117,7 @@ class SessionDriver(Node):
         self.verdicts.append((msg.message, vals))
 
     def _on_pose(self, msg: Any) -> None:
-        from ..nodes._messages import covariance_from_pose
+        from ..nodes.messages import covariance_from_pose
         p = msg.pose.pose.position
         self.poses.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
                            np.array([p.x, p.y, p.z]), covariance_from_pose(msg)))

@@ -9,7 +9,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..core._yaml import read_yaml
+from ..core.yaml_io import read_yaml
 
 __all__ = ['Target', 'default_plan', 'load_plan']
 

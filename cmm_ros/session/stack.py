@@ -16,49 +16,24 @@ interferometer driver, kinematics, workspace guard, viz (optional) and the recor
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..core.config import CmmConfig
 from ..core.geometry import Geometry
 from .plan import Target
 
+if TYPE_CHECKING:
+    from ..nodes.rclpy_adapter import SideExecutor
+
 __all__ = ['Stack', 'SessionNodes', 'session_stack', 'recorder_factory',
            'ExtraNodesFactory']
 
 ExtraNodesFactory = Callable[[Any, dict[str, Any]], Sequence[Any]]
-
-
-class _SideExecutor:
-    """A ``SingleThreadedExecutor`` spun in a daemon thread until :meth:`stop` (bounded)."""
-
-    def __init__(self, context: Any):
-        from rclpy.executors import SingleThreadedExecutor
-        self.executor = SingleThreadedExecutor(context=context)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name='session_side_executor',
-                                        daemon=True)
-
-    def add_node(self, node: Any) -> None:
-        self.executor.add_node(node)
-
-    def start(self) -> None:
-        if not self._thread.is_alive():
-            self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set() and self.executor.context.ok():
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def stop(self, timeout: float = 5.0) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout)
 
 
 class Stack:
@@ -96,16 +71,16 @@ class Stack:
         self.context: Any = None
         self.executor: Any = None
         self.nodes: list[Any] = []
-        self._side: _SideExecutor | None = None
+        self._side: SideExecutor | None = None
         self._side_nodes: list[Any] = []
 
     def __enter__(self) -> Stack:
         import rclpy
 
-        from ..nodes._executors import make_executor
+        from ..nodes.executors import make_executor
         if self.network:
-            from ..nodes._network import apply_network_profile
-            from ..nodes._security import check_security
+            from ..nodes.network import apply_network_profile
+            from ..nodes.security import check_security
             apply_network_profile()
             check_security()
         self.context = rclpy.Context()
@@ -124,7 +99,8 @@ class Stack:
         """
         if side:
             if self._side is None:
-                self._side = _SideExecutor(self.context)
+                from ..nodes.rclpy_adapter import SideExecutor
+                self._side = SideExecutor(self.context, name='session_side_executor')
             self._side.add_node(node)
             self._side_nodes.append(node)
             self._side.start()
