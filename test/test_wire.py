@@ -120,32 +120,14 @@ def test_node_topic_literals_are_in_the_table() -> None:
 
 
 def test_no_cross_package_underscore_imports() -> None:
-    """Nothing imports another package's private module (issue 15); the old names of the
-    public nodes modules are kept only for cmm_ros/session.py until its split lands."""
+    """Nothing imports another package's private module (issue 15)."""
     pat = re.compile(r'from \.\.[a-z_.]*\._[a-z]|from cmm_ros\.[a-z_.]*\._[a-z]'
                      r'|from \.\.?[a-z]+ import _[a-z]|from cmm_ros\.[a-z]+ import _[a-z]')
     bad = []
     for base in ('cmm_ros', 'test'):
         for path in sorted((ROOT / base).rglob('*.py')):
             rel = path.relative_to(ROOT).as_posix()
-            if rel in ('cmm_ros/session.py', 'cmm_ros/core/_yaml.py'):
-                continue
             for i, line in enumerate(path.read_text().splitlines(), 1):
                 if pat.search(line):
                     bad.append(f'{rel}:{i}: {line.strip()}')
     assert not bad, '\n'.join(bad)
-
-
-def test_old_nodes_module_names_alias_the_public_ones() -> None:
-    import importlib
-
-    from cmm_ros.nodes import executors, messages, qos
-    old = importlib.import_module('cmm_ros.nodes._qos')
-    assert old.data_qos is qos.data_qos and old.DEFAULT_DEPTH == qos.DEFAULT_DEPTH
-    old_ex = importlib.import_module('cmm_ros.nodes._executors')
-    old_msg = importlib.import_module('cmm_ros.nodes._messages')
-    assert old_ex.make_executor is executors.make_executor
-    assert old_msg.covariance_from_pose is messages.covariance_from_pose
-    with pytest.raises(ImportError):
-        importlib.import_module('cmm_ros.nodes._no_such_module')
-    assert not (ROOT / 'cmm_ros' / 'nodes' / '_qos.py').exists()

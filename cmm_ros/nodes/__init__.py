@@ -12,57 +12,18 @@ initialises rclpy without its signal handlers and installs its own, which only s
 flag; the spin loop (``spin_once(timeout_sec=0.1)``) sees it between callbacks, and the
 executor, the node and then the context are shut down in that order. A second signal
 during the clean-up falls back to the default handlers.
-
-Old module names: issue 15 made the shared modules public (``qos``, ``messages``,
-``batch``, ``executors``, ``params``, ``network``, ``security``, ``sequence``,
-``diagnostics``). Until cmm_ros/session.py (whose split is in flight) and the other
-branches use the new names, ``cmm_ros.nodes._qos`` etc. still import, as an alias of the
-public module (:class:`_OldNames`, no file at the old path, so that the renames merge as
-renames). Nothing else in cmm_ros/ or test/ uses them (test_wire.py checks).
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.abc
-import importlib.machinery
-import importlib.util
 import signal
 import sys
 import threading
-import types
 from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = ['run_node', 'prepare_process']
-
-_OLD_NAMES = {f'{__name__}._{m}': f'{__name__}.{m}'
-              for m in ('batch', 'diagnostics', 'executors', 'messages', 'network', 'params',
-                        'qos', 'security', 'sequence')}
-
-
-class _OldNames(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """``cmm_ros.nodes._x`` -> a module holding the names of ``cmm_ros.nodes.x``."""
-
-    def find_spec(self, fullname: str, path: Any = None, target: Any = None
-                  ) -> importlib.machinery.ModuleSpec | None:
-        if fullname not in _OLD_NAMES:
-            return None
-        return importlib.util.spec_from_loader(fullname, self)
-
-    def create_module(self, spec: importlib.machinery.ModuleSpec) -> None:
-        return None
-
-    def exec_module(self, module: types.ModuleType) -> None:
-        real = importlib.import_module(_OLD_NAMES[module.__name__])
-        module.__dict__.update({k: v for k, v in vars(real).items() if not k.startswith('__')})
-        module.__doc__ = f'Old name of {real.__name__} (issue 15).'
-
-
-if not any(isinstance(f, _OldNames) for f in sys.meta_path):
-    sys.meta_path.append(_OldNames())
-
 
 def prepare_process(prog: str, argv: Sequence[str] = ()) -> int | None:
     """Network profile and security check before ``rclpy.init``.

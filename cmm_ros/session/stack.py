@@ -3,7 +3,7 @@
 :class:`Stack` is a context manager around one isolated ``rclpy.Context``: on entry it
 initialises the context and creates the executor (rclpy's ``EventsExecutor``,
 ``'events'``, or a ``SingleThreadedExecutor``, ``'single'``; any kind
-``nodes._executors.make_executor`` knows); :meth:`Stack.add` puts a node on it (or, with
+``nodes.executors.make_executor`` knows); :meth:`Stack.add` puts a node on it (or, with
 ``side=True``, on a ``SingleThreadedExecutor`` spun in a second thread of this process,
 for nodes Jazzy's EventsExecutor cannot serve: subscriptions that take the message info,
 like the recorder's); on exit every node is removed and destroyed, the executors are
