@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -28,16 +29,22 @@ BIN = Path(sys.executable).parent
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_interferometer_stops_cleanly_while_publishing(probe, sig) -> None:
     node, spin = probe
-    got: list = []
-    node.create_subscription(JointState, 'joint_states', lambda m: got.append(1), 1000)
+    got: list[int] = []
+
+    def stamp(m: JointState) -> None:
+        got.append(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
+    node.create_subscription(JointState, 'joint_states', stamp, 1000)
     for _ in range(6):
+        started = time.time_ns()
         proc = subprocess.Popen([str(BIN / 'interferometer_node'), '--ros-args',
                                  '--params-file', str(CONFIG)], stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
         try:
-            got.clear()
-            # stop it while its timer publishes at full rate
-            wait_for(lambda: len(got) >= 200, 20.0, spin, 'joint_states from the node')
+            # stop it while its timer publishes at full rate: 200 samples of *this* process
+            # (stamped after its start; the previous one's may still sit in the queue, and
+            # counting them sent the signal before this one had installed its handlers)
+            wait_for(lambda started=started: sum(t >= started for t in got) >= 200, 20.0, spin,
+                     'joint_states from the node')
             proc.send_signal(sig)
             out, _ = proc.communicate(timeout=20)
         finally:

@@ -16,6 +16,7 @@ interferometer driver, kinematics, workspace guard, viz (optional) and the recor
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -34,6 +35,21 @@ __all__ = ['Stack', 'SessionNodes', 'session_stack', 'recorder_factory',
            'ExtraNodesFactory']
 
 ExtraNodesFactory = Callable[[Any, dict[str, Any]], Sequence[Any]]
+
+
+@contextmanager
+def _deferred_sigint() -> Iterator[Callable[[], bool]]:
+    """Within the block SIGINT only sets a flag (main thread only); yields ``flag()``."""
+    import signal
+    hit = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield hit.is_set
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: hit.set())
+    try:
+        yield hit.is_set
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class Stack:
@@ -124,14 +140,23 @@ class Stack:
         while not cond():
             if time.monotonic() > end:
                 return False
-            self.executor.spin_once(timeout_sec=step)
+            self._spin_once(step)
         return True
 
     def spin_for(self, seconds: float, step: float = 0.01) -> None:
         """Spin for ``seconds`` (wall time)."""
         end = time.monotonic() + seconds
         while time.monotonic() < end:
+            self._spin_once(step)
+
+    def _spin_once(self, step: float) -> None:
+        # Ctrl-C is taken between callbacks: a KeyboardInterrupt raised inside the
+        # EventsExecutor's C++ callback dispatch comes out as a pybind11 RuntimeError
+        # ("Unable to convert call argument"), a traceback instead of a clean stop
+        with _deferred_sigint() as interrupted:
             self.executor.spin_once(timeout_sec=step)
+        if interrupted():
+            raise KeyboardInterrupt
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
