@@ -57,13 +57,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _count_bag(path: Path) -> dict[str, dict[str, int]]:
-    """Messages and samples (PointCloud2 width) per topic, read with ``mcap`` directly."""
+    """Messages and samples (PointCloud2 width) per block topic, read with ``mcap`` directly
+    (the recorder's own /tf_static and any other topic are left out)."""
     import struct
 
     from mcap.reader import make_reader
     out: dict[str, dict[str, int]] = {}
     with open(path, 'rb') as f:
-        for _, channel, message in make_reader(f).iter_messages():
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema is None or schema.name != 'sensor_msgs/msg/PointCloud2':
+                continue
             d = out.setdefault(channel.topic, {'messages': 0, 'samples': 0,
                                                'first_ns': 2**63, 'last_ns': 0,
                                                'last_log_ns': 0})
