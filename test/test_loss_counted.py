@@ -136,9 +136,10 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
     guard = node_proc('workspace_guard_node', tmp_path, '-p', 'guard.max_request_age:=0.0')
     accepted: list = []
     diags: list = []
-    node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10000)
+    sub_acc = node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10000)
     rejected: list = []
-    node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10000)
+    sub_rej = node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append,
+                                       10000)
     node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, diagnostics_qos())
     pub = node.create_publisher(PointStamped, 'target/request', command_qos())  # keeps 100
 
@@ -149,10 +150,11 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
         m.point.x, m.point.y, m.point.z = 0.0, y, 0.4
         pub.publish(m)
     try:
+        # matched both ways (not only seen in the graph): request and verdict delivered
         wait_for(lambda: pub.get_subscription_count() >= 1
-                 and node.count_publishers('target/accepted') >= 1
-                 and node.count_publishers('target/rejected') >= 1, 30.0, spin, 'guard')
-        request()                 # matched: a reliable request is delivered
+                 and sub_acc.get_publisher_count() >= 1
+                 and sub_rej.get_publisher_count() >= 1, 30.0, spin, 'guard')
+        request()
         wait_for(lambda: accepted, 30.0, spin, 'first verdict')
         before = len(accepted)
         guard.popen.send_signal(signal.SIGSTOP)

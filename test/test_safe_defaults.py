@@ -309,10 +309,11 @@ def test_executable_refuses_remote_widening_and_logs_allowed_changes(probe, tmp_
         res = _set_remote(node, spin, 'workspace_guard_node', widen)
         assert not res.successful and 'locked' in res.reason
         rejected: list = []
-        node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
+        sub = node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
         pub = node.create_publisher(PointStamped, 'target/request', 10)
+        # matched both ways (not only seen in the graph): no verdict can be lost
         wait_for(lambda: pub.get_subscription_count() >= 2
-                 and node.count_publishers('target/rejected') >= 2, 30.0, spin, 'guards')
+                 and sub.get_publisher_count() >= 2, 30.0, spin, 'guards')
         pub.publish(_target((0.0, 0.0, 5.0), stamp_ns=time.time_ns()))
         wait_for(lambda: len(rejected) >= 1, 10.0, spin, 'a verdict')
         res = _set_remote(node, spin, 'live_guard', widen)
