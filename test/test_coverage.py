@@ -212,12 +212,19 @@ def _through_node(probe, legs: np.ndarray, namespace: str = ''):
     pub = node.create_publisher(JointState, f'{namespace}joint_states', data_qos())
     wait_for(lambda: pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0,
              30.0, spin, 'kinematics_node matched')
+    # the node's writer may match our reader after our reader matched it (volatile: what it
+    # sends before is lost), so the warm-up ends on an answer: a marker stamped 0 (before
+    # every real stamp, and an equal stamp is not 'backwards') until its pose comes back
+    def marker_answered() -> bool:
+        pub.publish(joint_state(0, legs[0], [0.0, 0.0, 0.0]))
+        return 0 in got
+    wait_for(marker_answered, 30.0, spin, 'the marker answered')
     n = legs.shape[0]
     for s in range(0, n, 400):   # within the RELIABLE depth (1000), waiting per batch
         end = min(s + 400, n)
         for i in range(s, end):
             pub.publish(joint_state(i + 1, legs[i], [0.0, 0.0, 0.0]))
-        wait_for(lambda end=end: len(got) >= end, 30.0, spin, f'{end} poses')
+        wait_for(lambda end=end: len(got) - (0 in got) >= end, 30.0, spin, f'{end} poses')
     node.destroy_subscription(sub)
     node.destroy_publisher(pub)
     pts = np.array([got[i + 1][0] for i in range(n)])
