@@ -45,20 +45,41 @@ def _point_stamps(path) -> np.ndarray:
 
 
 def test_sigstop_of_the_recorder_loss_counted_exactly(probe, tmp_path) -> None:
+    """The truth is the driver's own budget: it publishes or skips exactly BUDGET sample
+    periods, starting only once the recorder and this probe are matched, so every one of
+    them is recorded, lost by the recorder or counted as skipped by the driver (a starved
+    driver under load skips; the recorder cannot see that in sequence numbers)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+
+    from _faults import diag_values, statuses
+    from cmm_ros.nodes.qos import data_qos, diagnostics_qos
     node, spin = probe
+    budget = 10_000
+    seen: list = []
+    diags: list = []
+    node.create_subscription(JointState, 'joint_states', seen.append, data_qos(1000))
+    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, diagnostics_qos())
     bag = tmp_path / 'stopped.mcap'
     rec = recorder_proc(bag, tmp_path, ['joint_states'])
     sim = None
+
+    def driver_done() -> dict[str, str] | None:
+        done = [diag_values(s) for s in statuses(diags, 'interferometer_node')]
+        done = [v for v in done if v.get('state') == 'done']
+        return done[-1] if done else None
     try:
-        wait_for(lambda: node.count_subscribers('joint_states') >= 1, 30.0, spin, 'recorder')
+        wait_for(lambda: node.count_subscribers('joint_states') >= 2, 30.0, spin, 'recorder')
         sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
-                        '-p', 'simulator.true_geometry:=nominal')
-        wait_for(lambda: bag.exists() and bag.stat().st_size > 20_000, 30.0, spin,
-                 'recording under way')
+                        '-p', 'simulator.true_geometry:=nominal',
+                        '-p', f'max_samples:={budget}', '-p', 'wait_for_subscribers:=2')
+        wait_for(lambda: len(seen) >= 300, 60.0, spin, 'samples flowing')
         rec.popen.send_signal(signal.SIGSTOP)
         _sleep(spin, STOP_S)
         rec.popen.send_signal(signal.SIGCONT)
-        _sleep(spin, 1.5)
+        wait_for(driver_done, 60.0, spin, 'the driver to spend its budget')
+        final = driver_done()
+        assert final is not None
         sim.stop()
         wait_file_quiet(bag, 1.0, 30.0)
     finally:
@@ -68,34 +89,40 @@ def test_sigstop_of_the_recorder_loss_counted_exactly(probe, tmp_path) -> None:
         rc = rec.stop()
     out = rec.output()
     js = read_joint_states(bag)
+    skipped = int(final['samples_skipped'])
+    assert int(final['samples_published']) + skipped == budget
     missing, largest = grid_gaps(js.stamp_ns, PERIOD_NS)
     m = re.search(r'session_recorder: lost (\d+) message', out)
     assert m, out
     counted = int(m.group(1))
     meta = _metadata(bag)['cmm_ros.recording']
-    print(f'recorder SIGSTOP {STOP_S} s at 1 kHz: {len(js.stamp_ns)} joint_states recorded, '
-          f'missing on the grid {missing} (largest gap {largest}), counted {counted}, '
-          f'exit {rc}, record {meta["complete"]} lost_total {meta["lost_total"]}')
-    assert missing > 500, 'the stop must have cost samples (publisher keeps 1000)'
-    assert counted == missing
-    assert meta['complete'] == 'false' and int(meta['lost_total']) == missing
+    truth = budget - skipped - len(js.stamp_ns)
+    print(f'recorder SIGSTOP {STOP_S} s at 1 kHz: {len(js.stamp_ns)} of {budget} joint_states '
+          f'recorded, driver skipped {skipped}, lost {truth} (grid: {missing} missing, largest '
+          f'gap {largest}); recorder counted {counted}, exit {rc}, record '
+          f'{meta["complete"]} lost_total {meta["lost_total"]}')
+    assert truth > 500, 'the stop must have cost samples (publisher keeps 1000)'
+    assert counted == truth
+    assert meta['complete'] == 'false' and int(meta['lost_total']) == truth
     assert rc == 1 and 'partial' in out
 
 
 def test_sigstop_of_kinematics_loss_counted_exactly(probe, tmp_path) -> None:
+    from geometry_msgs.msg import PointStamped
+
+    from cmm_ros.nodes.qos import data_qos
     node, spin = probe
+    seen: list = []
+    node.create_subscription(PointStamped, 'probe/point', seen.append, data_qos(1000))
     bag = tmp_path / 'kin.mcap'
-    rec = recorder_proc(bag, tmp_path, ['probe/point', '/diagnostics'])
-    kin = node_proc('kinematics_node', tmp_path)
-    sim = None
+    rec = recorder_proc(bag, tmp_path, ['probe/point', 'probe/pose', '/diagnostics'])
+    # the chain starts on matching, not on a sleep: kinematics waits for the recorder's
+    # (and this probe's) readers, the driver's clock for kinematics' subscription
+    kin = node_proc('kinematics_node', tmp_path, '-p', 'wait_for_subscribers:=1')
+    sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
+                    '-p', 'simulator.true_geometry:=nominal', '-p', 'wait_for_subscribers:=1')
     try:
-        wait_for(lambda: node.count_subscribers('probe/point') >= 1
-                 and node.count_subscribers('joint_states') >= 1, 30.0, spin,
-                 'recorder and kinematics')
-        sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
-                        '-p', 'simulator.true_geometry:=nominal')
-        wait_for(lambda: bag.exists() and bag.stat().st_size > 20_000, 30.0, spin,
-                 'probe points recorded')
+        wait_for(lambda: len(seen) >= 300, 60.0, spin, 'probe points flowing')
         kin.popen.send_signal(signal.SIGSTOP)
         _sleep(spin, STOP_S)
         kin.popen.send_signal(signal.SIGCONT)
@@ -104,8 +131,7 @@ def test_sigstop_of_kinematics_loss_counted_exactly(probe, tmp_path) -> None:
         _sleep(spin, 2.5)
         wait_file_quiet(bag, 1.0, 30.0)
     finally:
-        if sim is not None:
-            sim.stop()
+        sim.stop()
         kin.popen.send_signal(signal.SIGCONT)
         kin.stop()
         rec.stop()
@@ -189,11 +215,10 @@ def test_sigstop_of_the_driver_skipped_samples_counted_exactly(probe, tmp_path) 
     node, spin = probe
     bag = tmp_path / 'drv.mcap'
     rec = recorder_proc(bag, tmp_path, ['joint_states', '/diagnostics'])
-    sim = None
+    # the driver's clock starts once the recorder's reader is matched
+    sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
+                    '-p', 'simulator.true_geometry:=nominal', '-p', 'wait_for_subscribers:=1')
     try:
-        wait_for(lambda: node.count_subscribers('joint_states') >= 1, 30.0, spin, 'recorder')
-        sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
-                        '-p', 'simulator.true_geometry:=nominal')
         wait_for(lambda: bag.exists() and bag.stat().st_size > 20_000, 30.0, spin,
                  'recording under way')
         sim.popen.send_signal(signal.SIGSTOP)
@@ -203,9 +228,8 @@ def test_sigstop_of_the_driver_skipped_samples_counted_exactly(probe, tmp_path) 
         sim.stop()
         wait_file_quiet(bag, 1.0, 30.0)
     finally:
-        if sim is not None:
-            sim.popen.send_signal(signal.SIGCONT)
-            sim.stop()
+        sim.popen.send_signal(signal.SIGCONT)
+        sim.stop()
         rec.stop()
     out = rec.output()
     js = read_joint_states(bag)

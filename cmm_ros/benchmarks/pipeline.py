@@ -132,9 +132,9 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
     """Three processes; exact counts from the bag (independent reader).
 
     The driver is told to publish exactly ``N = rate x duration`` samples (rounded to
-    whole blocks, ``block.max_samples``) and to start its sample clock only once both
+    whole blocks, ``max_samples``) and to start its sample clock only once both
     ``kinematics_node`` and ``session_recorder`` subscribe to ``joint_states_block``
-    (``block.wait_subscribers = 2``), so that discovery cannot eat the first blocks:
+    (``wait_for_subscribers = 2``), so that discovery cannot eat the first blocks:
     zero loss means exactly N samples on both block topics of the bag.
     """
     import rclpy
@@ -174,7 +174,7 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
             raise RuntimeError('kinematics_node / session_recorder did not come up')
         drv = Proc(exe('interferometer_node') + [
             '--ros-args', '-p', f'rate_hz:={float(rate)}', '-p', f'block.size:={block}',
-            '-p', f'block.max_samples:={n_target}', '-p', 'block.wait_subscribers:=2',
+            '-p', f'max_samples:={n_target}', '-p', 'wait_for_subscribers:=2',
             '-p', 'simulator.true_geometry:=nominal', '--log-level', 'warn'], 'driver')
         procs.append(drv)
         t0 = time.monotonic()

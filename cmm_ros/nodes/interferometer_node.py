@@ -62,12 +62,13 @@ def node_specs(nominal: Geometry | None = None) -> list[ParamSpec]:
                   'mode: one JointState per sample)', '', 0, 1_000_000, read_only=True),
         ParamSpec('block.decimation', 0, 'in block mode, every Nth sample also on '
                   'joint_states (0 = none)', '', 0, 100_000_000, read_only=True),
-        ParamSpec('block.max_samples', 0, 'in block mode, stop publishing after this many '
-                  'samples (0 = never; exact counts for benchmarks)', '', 0, 2**62,
-                  read_only=True),
-        ParamSpec('block.wait_subscribers', 0, 'in block mode, start the sample clock only '
-                  'once joint_states_block has this many subscribers (0 = at once)', '', 0,
-                  1000, read_only=True),
+        ParamSpec('max_samples', 0, 'stop publishing after this many sample periods '
+                  '(published + skipped; 0 = never): exact counts for tests and benchmarks',
+                  '', 0, 2**62, read_only=True),
+        ParamSpec('wait_for_subscribers', 0, 'start the sample clock only once the data '
+                  'topic (joint_states, or joint_states_block in block mode) has this many '
+                  'matched subscriptions (0 = at once): no sample is published unheard',
+                  '', 0, 1000, read_only=True),
         ParamSpec('qos.block_depth', 100, 'history depth of joint_states_block (RELIABLE; '
                   'blocks)', '', 1, 10000, read_only=True),
         ParamSpec('hardware_id', 'cmm-sim-interferometer', 'hardware_id in /diagnostics',
@@ -152,8 +153,8 @@ class InterferometerNode(Node):
         self.block_size = int(v['block.size'])
         self.decimation = int(v['block.decimation'])
         self.blocks_published = 0
-        self.max_samples = int(v['block.max_samples'])
-        self._wait_subscribers = int(v['block.wait_subscribers']) if self.block_size else 0
+        self.max_samples = int(v['max_samples'])
+        self._wait_subscribers = int(v['wait_for_subscribers'])
         self._pub_block = None
         if self.block_size:
             self._pub_block = self.create_publisher(PointCloud2, 'joint_states_block',
@@ -251,19 +252,41 @@ class InterferometerNode(Node):
             return
         self.targets += 1
 
-    def _tick(self) -> None:
+    def _due(self, whole: int = 1) -> int:
+        """Samples due now (a multiple of ``whole``), after the subscriber gate and budget.
+
+        Counts as ``samples_skipped`` what exceeds one burst (about 1 s of samples: the
+        node was starved), so that every sample period is published or counted.
+        """
+        if self._wait_subscribers:  # the sample clock starts when the chain is there
+            pub = self._pub_block if self._pub_block is not None else self._pub
+            self._t0_ns = self.get_clock().now().nanoseconds
+            if pub.get_subscription_count() < self._wait_subscribers:
+                return 0
+            self._wait_subscribers = 0
         elapsed_ns = self.get_clock().now().nanoseconds - self._t0_ns
         due = int(elapsed_ns * self.rate_hz // 1_000_000_000) + 1  # samples with t_k <= now
-        n = due - self._next_k
-        if n <= 0:
-            return
+        if self.max_samples:
+            due = min(due, self.max_samples)
+        n = (due - self._next_k) // whole * whole
         if n > self._max_burst:
-            self.samples_skipped += n - self._max_burst
-            self._next_k += n - self._max_burst
+            skip = n - self._max_burst
+            self.samples_skipped += skip
+            self._next_k += skip
             n = self._max_burst
+        return max(n, 0)
+
+    def _stamps(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices and stamps (ns) of the next ``n`` samples; advances the sample counter."""
         k = np.arange(self._next_k, self._next_k + n)
         self._next_k += n
-        stamps_ns = self._t0_ns + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
+        return k, self._t0_ns + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
+
+    def _tick(self) -> None:
+        n = self._due()
+        if n <= 0:
+            return
+        k, stamps_ns = self._stamps(n)
         samples = self.machine.sample(k / self.rate_hz)
         self.samples_invalid += int((~samples.beam_ok.all(axis=1)).sum())
         publish = self._pub.publish
@@ -284,29 +307,12 @@ class InterferometerNode(Node):
     def _tick_block(self) -> None:
         pub = self._pub_block
         assert pub is not None
-        if self._wait_subscribers:  # the sample clock starts when the chain is there
-            if pub.get_subscription_count() < self._wait_subscribers:
-                self._t0_ns = self.get_clock().now().nanoseconds
-                return
-            self._wait_subscribers = 0
-            self._t0_ns = self.get_clock().now().nanoseconds
-        elapsed_ns = self.get_clock().now().nanoseconds - self._t0_ns
-        due = int(elapsed_ns * self.rate_hz // 1_000_000_000) + 1
-        if self.max_samples:
-            due = min(due, self.max_samples)
         bs = self.block_size
-        n = (due - self._next_k) // bs * bs  # whole blocks only
+        n = self._due(whole=bs)  # whole blocks only
         if n <= 0:
             return
-        if n > self._max_burst:
-            skip = n - self._max_burst
-            self.samples_skipped += skip
-            self._next_k += skip
-            n = self._max_burst
         for _ in range(n // bs):
-            k = np.arange(self._next_k, self._next_k + bs)
-            self._next_k += bs
-            stamps_ns = self._t0_ns + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
+            k, stamps_ns = self._stamps(bs)
             samples = self.machine.sample(k / self.rate_hz)
             ok = np.asarray(samples.beam_ok.all(axis=1), dtype=np.bool_)
             self.samples_invalid += int(bs - np.count_nonzero(ok))
@@ -317,6 +323,17 @@ class InterferometerNode(Node):
                     self._pub.publish(joint_state(int(stamps_ns[i]), samples.legs[i],
                                                   samples.velocities[i]))
         self.diagnostics.count += n
+
+    @property
+    def state(self) -> str:
+        """``waiting_for_subscribers``, ``publishing``, ``done`` (budget spent) or ``stopped``."""
+        if self._timer is None:
+            return 'stopped'
+        if self._wait_subscribers:
+            return 'waiting_for_subscribers'
+        if self.max_samples and self._next_k >= self.max_samples:
+            return 'done'
+        return 'publishing'
 
     def _status(self) -> tuple[int, str, dict[str, Any]]:
         m = self.machine
@@ -330,6 +347,7 @@ class InterferometerNode(Node):
             level, message = diag.WARN, f'rate {rate:.1f} Hz below configured {self.rate_hz:g} Hz'
         tgt = m.target
         return level, message, {
+            'state': self.state,
             'samples_published': self.diagnostics.count,
             'samples_invalid': self.samples_invalid,
             'samples_skipped': self.samples_skipped,
