@@ -49,10 +49,10 @@ def test_sigstop_of_the_recorder_loss_counted_exactly(probe, tmp_path) -> None:
     periods, starting only once the recorder and this probe are matched, so every one of
     them is recorded, lost by the recorder or counted as skipped by the driver (a starved
     driver under load skips; the recorder cannot see that in sequence numbers)."""
+    from _faults import diag_values, statuses
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
 
-    from _faults import diag_values, statuses
     from cmm_ros.nodes.qos import data_qos, diagnostics_qos
     node, spin = probe
     budget = 10_000

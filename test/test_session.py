@@ -112,3 +112,62 @@ def test_source_convention_is_one_flag_away(tmp_path, capsys) -> None:
     assert rc == 0 and data['published_covariance'].startswith('normal: sigma = eps / 3')
     assert data['targets'][0]['principal_sigma'] < 1e-6 < data['targets'][1]['guard'][
         'sigma_principal']
+
+
+def test_recorded_session_reprocesses_to_the_node_exactly(tmp_path, capsys) -> None:
+    """The bag records the kinematics node's noise_sigma and range_margin, so offline
+    equals online: the same points and covariances to rounding (the node's per-message
+    path and the batch kernel agree within 1e-15 m and 1e-13 relative,
+    test_kernel_equivalence); without the record the covariances differed by ~3e-6."""
+    from cmm_ros.bag.reader import bag_info
+    from cmm_ros.bag.reprocess import reprocess_bag
+    from cmm_ros.cli import main
+    from cmm_ros.core.errormodel import DEFAULT_RANGE_MARGIN
+    f = tmp_path / 'plan.yaml'
+    f.write_text('- {point: [0.01, 0.0, 0.4], dwell: 0.2, expect: accepted}\n')
+    bag = tmp_path / 's.mcap'
+    assert main(['session', '--plan', str(f), '--json', '--no-plot', '--record', str(bag),
+                 '--time-limit', '20', '--rate', '200']) == 0
+    capsys.readouterr()
+    kin = bag_info(bag).session_config['kinematics']
+    assert kin == {'noise_sigma': 1e-9, 'range_margin': DEFAULT_RANGE_MARGIN}
+    rep = reprocess_bag(bag)
+    assert rep.difference.n_matched > 50 and rep.difference.n_recorded_only == 0
+    assert rep.difference.max_m <= 1e-15
+    assert rep.covariance_max_rel is not None and rep.covariance_max_rel <= 1e-12
+
+
+@pytest.mark.ros
+@pytest.mark.multiprocess
+def test_ctrl_c_stops_a_session_cleanly(probe, tmp_path) -> None:
+    """Ctrl-C in the middle of a recorded ``cmm session``: exit 130, no traceback, and the
+    bag is closed (footer and summary written: complete, readable without --recover)."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import wait_for
+    from geometry_msgs.msg import PointStamped
+
+    from cmm_ros.bag.reader import bag_info
+    node, spin = probe
+    got: list = []
+    sub = node.create_subscription(PointStamped, 'probe/point', got.append, 1000)
+    bag = tmp_path / 'cut.mcap'
+    proc = subprocess.Popen([str(Path(sys.executable).parent / 'cmm'), 'session', '--no-plot',
+                             '--record', str(bag), '--time-limit', '60'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: sub.get_publisher_count() >= 1 and len(got) >= 200, 60.0, spin,
+                 'the session measuring')
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+    assert proc.returncode == 130, out
+    assert 'Traceback' not in out, out
+    info = bag_info(bag)
+    assert info.complete and info.topics['/joint_states'].count > 0

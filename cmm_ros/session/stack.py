@@ -37,19 +37,41 @@ __all__ = ['Stack', 'SessionNodes', 'session_stack', 'recorder_factory',
 ExtraNodesFactory = Callable[[Any, dict[str, Any]], Sequence[Any]]
 
 
-@contextmanager
-def _deferred_sigint() -> Iterator[Callable[[], bool]]:
-    """Within the block SIGINT only sets a flag (main thread only); yields ``flag()``."""
-    import signal
-    hit = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield hit.is_set
-        return
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: hit.set())
-    try:
-        yield hit.is_set
-    finally:
-        signal.signal(signal.SIGINT, previous)
+class _DeferredSigint:
+    """For the life of a :class:`Stack`: SIGINT only sets a flag, taken between callbacks.
+
+    Installed once (main thread only) on entry, restored on close. A KeyboardInterrupt
+    raised inside the EventsExecutor's C++ callback dispatch comes out as a pybind11
+    RuntimeError ("Unable to convert call argument"), a traceback instead of a clean
+    stop; so the first Ctrl-C is raised by :meth:`Stack.spin_once` between callbacks. A
+    second one, before that, interrupts at once (the default handler is back).
+    """
+
+    def __init__(self) -> None:
+        self.hit = threading.Event()
+        self._previous: Any = None
+
+    def install(self) -> None:
+        import signal
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def handler(signum: int, frame: Any) -> None:
+            self.hit.set()
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+        self._previous = signal.signal(signal.SIGINT, handler)
+
+    def restore(self) -> None:
+        import signal
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+    def check(self) -> None:
+        """Raise the deferred KeyboardInterrupt (once)."""
+        if self.hit.is_set():
+            self.hit.clear()
+            raise KeyboardInterrupt
 
 
 class Stack:
@@ -89,6 +111,7 @@ class Stack:
         self.nodes: list[Any] = []
         self._side: SideExecutor | None = None
         self._side_nodes: list[Any] = []
+        self._sigint = _DeferredSigint()
 
     def __enter__(self) -> Stack:
         import rclpy
@@ -106,6 +129,7 @@ class Stack:
         except BaseException:
             rclpy.try_shutdown(context=self.context)
             raise
+        self._sigint.install()
         return self
 
     def add(self, node: Any, side: bool = False) -> Any:
@@ -131,7 +155,8 @@ class Stack:
         return self.add(rclpy.create_node(name, context=self.context, **kwargs))
 
     def spin_once(self, timeout_sec: float = 0.005) -> None:
-        self.executor.spin_once(timeout_sec=timeout_sec)
+        """One executor step; a Ctrl-C received since the last step is raised here."""
+        self._spin_once(timeout_sec)
 
     def spin_until(self, cond: Callable[[], bool], limit: float,
                    deadline: float = float('inf'), step: float = 0.005) -> bool:
@@ -150,13 +175,10 @@ class Stack:
             self._spin_once(step)
 
     def _spin_once(self, step: float) -> None:
-        # Ctrl-C is taken between callbacks: a KeyboardInterrupt raised inside the
-        # EventsExecutor's C++ callback dispatch comes out as a pybind11 RuntimeError
-        # ("Unable to convert call argument"), a traceback instead of a clean stop
-        with _deferred_sigint() as interrupted:
-            self.executor.spin_once(timeout_sec=step)
-        if interrupted():
-            raise KeyboardInterrupt
+        # Ctrl-C is taken between callbacks (_DeferredSigint)
+        self._sigint.check()
+        self.executor.spin_once(timeout_sec=step)
+        self._sigint.check()
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
@@ -164,6 +186,7 @@ class Stack:
     def close(self) -> None:
         """Stop the side thread, remove and destroy every node, shut everything down."""
         import rclpy
+        self._sigint.restore()
         if self._side is not None:
             self._side.stop()
         for node in self.nodes:
@@ -233,14 +256,23 @@ def _parameters(config: CmmConfig, seed: int, rate_hz: float, max_speed: float,
 
 
 def session_metadata(config: CmmConfig, true_geometry: Geometry, seed: int, rate_hz: float,
-                     plan: Sequence[Target]) -> dict[str, Any]:
-    """The ``cmm_ros.session`` record handed to the extra nodes (the recorder)."""
-    return {
+                     plan: Sequence[Target], kinematics: Any = None) -> dict[str, Any]:
+    """The ``cmm_ros.session`` record handed to the extra nodes (the recorder).
+
+    With the running ``kinematics`` node, its ``noise_sigma`` (m) and ``range_margin`` (m)
+    are recorded too, so that ``cmm reprocess`` recomputes the node's covariance and range
+    checks exactly (:func:`cmm_ros.bag.reprocess.reprocess_bag`).
+    """
+    meta: dict[str, Any] = {
         'nominal': config.to_parameters(),
         'true_geometry': true_geometry.to_dict(),
         'simulator_seed': int(seed), 'rate_hz': float(rate_hz),
         'plan': [{'name': t.name, 'point': list(t.point), 'dwell': t.dwell} for t in plan],
     }
+    if kinematics is not None:
+        meta['kinematics'] = {'noise_sigma': float(kinematics.noise_sigma),
+                              'range_margin': float(kinematics.params.values['range_margin'])}
+    return meta
 
 
 @contextmanager
@@ -283,7 +315,7 @@ def session_stack(config: CmmConfig, plan: Sequence[Target] = (), *, seed: int =
             nodes.viz = stack.add(VizNode(context=ctx, parameter_overrides=shared))
         if extra_nodes_factory is not None:
             meta = session_metadata(config, nodes.interferometer.true_geometry, seed,
-                                    rate_hz, plan)
+                                    rate_hz, plan, nodes.kinematics)
             for node in extra_nodes_factory(ctx, meta):
                 nodes.extra.append(stack.add(node, side=executor == 'events'))
         yield stack, nodes
