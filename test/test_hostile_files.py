@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+from importlib.util import find_spec
 from pathlib import Path
 
 import pytest
@@ -175,8 +176,15 @@ def test_type_that_lies_is_refused(tmp_path) -> None:
     # the honest file passes (the check can succeed)
     ok = bag_info(_bag(tmp_path / 'ok.mcap'))
     assert check_topic(ok.topics['/joint_states']) == JS
+    # every topic of the project's own session bag passes, but /tf_static: no tf2_msgs
+    # wheel exists on PyPI (bag/tf.py writes it without one), so here it is not installed
+    # and replay skips it with a notice
     for t in bag_info(SAMPLE).topics.values():
-        check_topic(t)
+        if t.name == '/tf_static' and find_spec('tf2_msgs') is None:
+            with pytest.raises(UntrustedBag, match='not an installed interface'):
+                check_topic(t)
+        else:
+            check_topic(t)
 
 
 def test_message_encoding_must_be_cdr(tmp_path) -> None:

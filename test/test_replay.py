@@ -194,6 +194,7 @@ def test_replay_next_to_a_live_stack_sends_no_command_and_loses_nothing(ros_cont
     --wait-for-subscribers 1 every replayed message reaches it, counted as matched, and
     not one target arrives on the command topics."""
     import subprocess
+    from importlib.util import find_spec
 
     from _faults import exe, ros_env
 
@@ -202,9 +203,12 @@ def test_replay_next_to_a_live_stack_sends_no_command_and_loses_nothing(ros_cont
     sample = REPO / 'bags' / 'sample.mcap'
     info = bag_info(sample)
     sink = Node('live_machine', context=ros_context)
-    got = {t: 0 for t in info.topics}
+    # /tf_static's tf2_msgs has no PyPI wheel: not installed here, so not replayed (noticed)
+    uninstalled = [t for t, ti in info.topics.items() if find_spec(ti.type.split('/')[0]) is None]
+    topics = {t: ti for t, ti in info.topics.items() if t not in uninstalled}
+    got = {t: 0 for t in topics}
     qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-    for t, ti in info.topics.items():
+    for t, ti in topics.items():
         sink.create_subscription(trusted_message_class(ti), t,
                                  lambda m, t=t: got.__setitem__(t, got[t] + 1), qos)
     ex = SingleThreadedExecutor(context=ros_context)
@@ -218,7 +222,7 @@ def test_replay_next_to_a_live_stack_sends_no_command_and_loses_nothing(ros_cont
                  lambda: ex.spin_once(timeout_sec=0.01), 'bag_replay finished')
         err = proc.stderr.read()
         assert proc.returncode == 0, err
-        replayed = [t for t in info.topics if t not in ('/target/request', '/target/accepted')]
+        replayed = [t for t in topics if t not in ('/target/request', '/target/accepted')]
         wait_for(lambda: all(got[t] >= info.topics[t].count for t in replayed), 10.0,
                  lambda: ex.spin_once(timeout_sec=0.01), 'every replayed message delivered')
     finally:
@@ -230,6 +234,8 @@ def test_replay_next_to_a_live_stack_sends_no_command_and_loses_nothing(ros_cont
     print(err)
     assert got['/target/request'] == 0 and got['/target/accepted'] == 0, got
     assert 'not replaying command topics /target/accepted, /target/request' in err
+    for t in uninstalled:
+        assert f'not replayed: {t} ({info.topics[t].type} is not installed)' in err, err
     for t in replayed:
         n = info.topics[t].count
         assert got[t] == n, (t, got[t], n)

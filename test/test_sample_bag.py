@@ -23,6 +23,9 @@ TYPES = {
     '/target/accepted': 'geometry_msgs/msg/PointStamped',
     '/target/rejected': 'diagnostic_msgs/msg/DiagnosticStatus',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+    '/tf_static': 'tf2_msgs/msg/TFMessage',
+    '/viz/machine': 'visualization_msgs/msg/MarkerArray',
+    '/viz/probe': 'visualization_msgs/msg/MarkerArray',
 }
 
 
@@ -37,6 +40,10 @@ def test_sample_bag_is_small_complete_and_has_the_stack_topics():
     assert counts['/target/request'] == counts['/target/accepted'] + counts['/target/rejected']
     assert counts['/target/rejected'] >= 3
     assert info.session_config is not None and 'nominal' in info.session_config
+    # the picture of the machine (a viewer needs the frames and the markers) and the
+    # kinematics settings that make cmm reprocess exact
+    assert counts['/tf_static'] == 1 and counts['/viz/machine'] > 5
+    assert info.session_config['kinematics']['noise_sigma'] == 1e-9
 
 
 def test_independent_readers_agree_with_ours():

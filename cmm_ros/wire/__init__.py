@@ -84,9 +84,13 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'diagnostics',
           ('interferometer_node', 'kinematics_node', 'workspace_guard_node', _REPLAY),
           (_REC,)),
-    Topic('viz/machine', 'visualization_msgs/msg/MarkerArray', 'latched', ('viz_node',),
+    Topic('viz/machine', 'visualization_msgs/msg/MarkerArray', 'latched',
+          ('viz_node', _REPLAY), (_REC,)),
+    Topic('viz/probe', 'visualization_msgs/msg/MarkerArray', 'viz', ('viz_node', _REPLAY),
           (_REC,)),
-    Topic('viz/probe', 'visualization_msgs/msg/MarkerArray', 'viz', ('viz_node',), (_REC,)),
+    # written into the bag by the recorder itself (bag/tf.py), replayed where tf2_msgs is
+    # installed (a ROS install; no PyPI wheel)
+    Topic('/tf_static', 'tf2_msgs/msg/TFMessage', 'latched', (_REPLAY,), (), recorded=False),
     Topic('/clock', 'rosgraph_msgs/msg/Clock', 'clock', (_REPLAY,), (), recorded=False),
 )}
 
