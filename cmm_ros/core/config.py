@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from .errormodel import validate_parameter_covariance
 from .geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
+from .layout import N_PARAMS
 from .yaml_io import read_yaml
 
 __all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
@@ -151,10 +152,11 @@ def parse_covariance(value: Any) -> NDArray[np.float64]:
     except (TypeError, ValueError):
         raise ConfigError('tolerance.covariance must be 225 numbers (15 x 15, row-major, '
                           f'canonical order), got {value!r:.60}') from None
-    if arr.size != 225 or arr.ndim not in (1, 2) or (arr.ndim == 2 and arr.shape != (15, 15)):
+    n = N_PARAMS
+    if arr.size != n * n or arr.ndim not in (1, 2) or (arr.ndim == 2 and arr.shape != (n, n)):
         raise ConfigError('tolerance.covariance must have 225 values (15 x 15, row-major, '
                           f'canonical order), got shape {arr.shape}')
-    arr = arr.reshape(15, 15)
+    arr = arr.reshape(n, n)
     if not np.isfinite(arr).all():
         i = int(np.flatnonzero(~np.isfinite(arr.reshape(-1)))[0])
         raise ConfigError(f'tolerance.covariance[{i}] must be finite, got {arr.reshape(-1)[i]!r}')

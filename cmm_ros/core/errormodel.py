@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import PARAMETER_NAMES, Geometry, GeometryError, leg_block_indices
+from .geometry import Geometry, GeometryError
 from .kinematics import KinematicsError, _forward_block, _forward_into, as_points, forward_ab
+from .layout import N_LEGS, N_PARAMS, PARAMETER_NAMES, leg_block_indices
 
 __all__ = [
     'SingularConfigurationError',
@@ -50,7 +51,7 @@ DEFAULT_RANGE_MARGIN = 1e-6
 #: 95 % coverage factor of a 3-D Gaussian ellipsoid: sqrt(chi2_3^-1(0.95)) (JCGM 102 7.7).
 K95_3D = 2.7954834829151074
 
-_LEG_BLOCKS = np.array([leg_block_indices(i) for i in range(3)])  # (3, 5)
+_LEG_BLOCKS = np.array([leg_block_indices(i) for i in range(N_LEGS)])  # (3, 5)
 
 
 class SingularConfigurationError(KinematicsError):
@@ -158,7 +159,7 @@ def jacobian(points: Any, geometry: Geometry) -> FloatArray:
     """
     pts, single = as_points(points)
     uinv, coeff, _ = _frames(pts, geometry)
-    jac = np.zeros((pts.shape[0], 3, 15))
+    jac = np.zeros((pts.shape[0], 3, N_PARAMS))
     for leg in range(3):
         # column block of leg `leg`: U^-1[:, :, leg] (N,3) outer coeff[:, leg, :] (N,5)
         jac[:, :, _LEG_BLOCKS[leg]] = uinv[:, :, leg, None] * coeff[:, None, leg, :]
@@ -184,9 +185,9 @@ def validate_parameter_covariance(cov: Any) -> FloatArray:
         arr = np.asarray(cov, dtype=float)
     except (TypeError, ValueError) as exc:
         raise GeometryError(f'parameter covariance must be numeric, got {cov!r}') from exc
-    if arr.shape == (15,):
+    if arr.shape == (N_PARAMS,):
         arr = np.diag(arr)
-    if arr.shape != (15, 15):
+    if arr.shape != (N_PARAMS, N_PARAMS):
         raise GeometryError(
             f'parameter covariance must be (15,) variances or (15, 15), got {arr.shape}')
     if not np.isfinite(arr).all():
@@ -447,7 +448,7 @@ def _machine_form(geometry: Geometry, lam: FloatArray) -> FloatArray:
     rp = np.asarray(geometry.platform_radius)
     cf, sf = np.cos(geometry.frame_angle), np.sin(geometry.frame_angle)
     cp, sp = np.cos(geometry.platform_angle), np.sin(geometry.platform_angle)
-    t = np.zeros((9, 15))
+    t = np.zeros((9, N_PARAMS))
     for i in range(3):
         il, irp, irf, ithp, ithf = leg_block_indices(i)
         t[3 * i, [irp, irf, ithp, ithf]] = (-cp[i], cf[i], rp[i] * sp[i], -rf[i] * sf[i])

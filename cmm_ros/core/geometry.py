@@ -7,7 +7,8 @@ translates, each leg equation is a sphere about the planar joint offset
 ``(a_i, b_i, 0)`` with ``a_i = Rf_i cos thf_i - Rp_i cos thp_i`` and
 ``b_i = Rf_i sin thf_i - Rp_i sin thp_i`` (model.md section 3).
 
-The 15 parameters are ordered canonically as in the source::
+The 15 parameters are ordered canonically as in the source (named layout, groups and
+slices: :mod:`cmm_ros.core.layout`, re-exported here)::
 
     l1 l2 l3  Rp1 Rp2 Rp3  Rf1 Rf2 Rf3  thp1 thp2 thp3  thf1 thf2 thf3
 
@@ -26,6 +27,17 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from .layout import (
+    GROUPS,
+    LEG_PARAMETER_KINDS,
+    LEGS,
+    N_PARAMS,
+    PARAMETER_GROUPS,
+    PARAMETER_NAMES,
+    PARAMETER_UNITS,
+    leg_block_indices,
+)
+
 __all__ = [
     'PARAMETER_NAMES',
     'PARAMETER_GROUPS',
@@ -36,52 +48,11 @@ __all__ = [
     'PRESETS',
     'preset',
     'leg_block_indices',
+    'N_PARAMS',
+    'LEG_PARAMETER_KINDS',
 ]
 
 FloatArray = NDArray[np.float64]
-
-#: Canonical order of the 15 parameters (Jacobian columns, covariance rows).
-PARAMETER_NAMES: tuple[str, ...] = (
-    'l1', 'l2', 'l3',
-    'Rp1', 'Rp2', 'Rp3',
-    'Rf1', 'Rf2', 'Rf3',
-    'thp1', 'thp2', 'thp3',
-    'thf1', 'thf2', 'thf3',
-)
-
-#: SI unit of each canonical parameter.
-PARAMETER_UNITS: tuple[str, ...] = ('m',) * 9 + ('rad',) * 6
-
-#: Parameter groups used by the uncertainty budget: name -> canonical indices.
-PARAMETER_GROUPS: dict[str, tuple[int, ...]] = {
-    'legs': (0, 1, 2),
-    'platform_radii': (3, 4, 5),
-    'frame_radii': (6, 7, 8),
-    'platform_angles': (9, 10, 11),
-    'frame_angles': (12, 13, 14),
-}
-
-#: Per-leg parameter kinds, in the order used inside a leg block.
-LEG_PARAMETER_KINDS: tuple[str, ...] = ('l', 'Rp', 'Rf', 'thp', 'thf')
-
-
-def leg_block_indices(leg: int) -> tuple[int, int, int, int, int]:
-    """Canonical indices of leg ``leg``'s five parameters (l, Rp, Rf, thp, thf).
-
-    Parameters
-    ----------
-    leg : int
-        Leg index 0, 1 or 2.
-
-    Returns
-    -------
-    tuple of 5 int
-        Indices into the canonical 15-vector.
-    """
-    if leg not in (0, 1, 2):
-        raise ValueError(f'leg index must be 0, 1 or 2, got {leg!r}')
-    return (leg, 3 + leg, 6 + leg, 9 + leg, 12 + leg)
-
 
 class GeometryError(ValueError):
     """An invalid geometry or tolerance; the message names the offending value."""
@@ -232,16 +203,15 @@ class Geometry:
         -------
         (15,) or (N, 15) float array (m and rad)
         """
-        geo = np.concatenate([
-            self.platform_radius, self.frame_radius, self.platform_angle, self.frame_angle])
+        geo = np.concatenate([getattr(self, g.key) for g in GROUPS[1:]])
         if legs is None:
-            return np.concatenate([np.zeros(3), geo])
+            return np.concatenate([np.zeros(LEGS.stop), geo])
         legs_arr = np.asarray(legs, dtype=float)
         if legs_arr.shape[-1:] != (3,):
             raise ValueError(f'legs must have shape (..., 3), got {legs_arr.shape}')
-        out = np.empty(legs_arr.shape[:-1] + (15,))
-        out[..., :3] = legs_arr
-        out[..., 3:] = geo
+        out = np.empty(legs_arr.shape[:-1] + (N_PARAMS,))
+        out[..., LEGS] = legs_arr
+        out[..., LEGS.stop:] = geo
         return out
 
     def with_changes(self, **changes: Any) -> Geometry:
@@ -309,7 +279,7 @@ class Tolerances:
     frame_angle: tuple[float, float, float] = (0.0005 * _DEG,) * 3
 
     def __post_init__(self) -> None:
-        for key in ('leg', 'platform_radius', 'frame_radius', 'platform_angle', 'frame_angle'):
+        for key in (g.key for g in GROUPS):
             vals = _vec3(f'tolerance.{key}', getattr(self, key))
             for i, v in enumerate(vals):
                 if v < 0.0:
@@ -319,9 +289,7 @@ class Tolerances:
     @property
     def eps(self) -> FloatArray:
         """(15,) tolerances in canonical order (m, rad)."""
-        return np.concatenate([
-            self.leg, self.platform_radius, self.frame_radius,
-            self.platform_angle, self.frame_angle])
+        return np.concatenate([getattr(self, g.key) for g in GROUPS])
 
     def sigma(self, convention: Literal['normal', 'rectangular'] = 'normal',
               k: float = 3.0) -> FloatArray:
