@@ -37,13 +37,14 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from .errormodel import validate_parameter_covariance
 from .geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
 from .layout import N_PARAMS
+from .parameter_covariance import ParameterCovariance
 from .yaml_io import read_yaml
 
 __all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
-           'read_ros_parameters', 'parse_covariance']
+           'read_ros_parameters', 'parse_covariance', 'parse_parameter_covariance',
+           'ParameterCovariance']
 
 Convention = Literal['normal', 'rectangular']
 
@@ -63,6 +64,16 @@ class CmmConfig:
     convention : {'normal', 'rectangular'}
     coverage_factor : float
         k for the normal convention (sigma = eps / k); the source uses 3.
+    covariance : (15, 15) or (225,) array_like, or ParameterCovariance, optional
+        Full parameter covariance (``tolerance.covariance``); replaces the tolerances'
+        diagonal one. Validated once here (:func:`parse_covariance`); kept as a
+        (15, 15) array.
+
+    Attributes
+    ----------
+    lambda_p : ParameterCovariance
+        The published parameter covariance: the full one if given, else the diagonal one
+        of the tolerances and the convention (never densified).
     """
 
     geometry: Geometry = field(default_factory=Geometry)
@@ -70,6 +81,7 @@ class CmmConfig:
     convention: Convention = 'normal'
     coverage_factor: float = 3.0
     covariance: NDArray[np.float64] | None = field(default=None, compare=False)
+    lambda_p: ParameterCovariance = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.convention not in ('normal', 'rectangular'):
@@ -80,22 +92,26 @@ class CmmConfig:
         if not (isinstance(k, (int, float)) and math.isfinite(k) and k > 0):
             raise ConfigError(f'tolerance.coverage_factor must be finite and > 0, got {k!r}')
         if self.covariance is not None:
-            object.__setattr__(self, 'covariance', parse_covariance(self.covariance))
+            lam = parse_parameter_covariance(self.covariance)
+            object.__setattr__(self, 'covariance', np.array(lam.matrix))
+        else:
+            lam = ParameterCovariance.from_variances(
+                self.tolerances.sigma(self.convention, self.coverage_factor) ** 2)
+        object.__setattr__(self, 'lambda_p', lam)
 
     @property
     def sigma(self) -> NDArray[np.float64]:
         """(15,) parameter standard uncertainties (m, rad)."""
         if self.covariance is not None:
-            return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+            return self.lambda_p.sigma
         return self.tolerances.sigma(self.convention, self.coverage_factor)
 
     @property
     def parameter_covariance(self) -> NDArray[np.float64]:
-        """(15, 15) parameter covariance: ``tolerance.covariance`` if given, else the
-        diagonal one of the tolerances and the convention."""
-        if self.covariance is not None:
-            return self.covariance.copy()
-        return np.diag(self.tolerances.sigma(self.convention, self.coverage_factor) ** 2)
+        """(15, 15) parameter covariance as a new dense array: ``tolerance.covariance``
+        if given, else the diagonal one of the tolerances and the convention (kernels take
+        :attr:`lambda_p`, which keeps a diagonal one diagonal)."""
+        return np.array(self.lambda_p.matrix)
 
     @property
     def convention_text(self) -> str:
@@ -126,15 +142,17 @@ class CmmConfig:
 
     def with_covariance(self, covariance: Any | None) -> CmmConfig:
         """A copy whose published parameter covariance is ``covariance`` (or none)."""
+        if covariance is not None and not isinstance(covariance, ParameterCovariance):
+            covariance = np.asarray(covariance, dtype=float)
         return CmmConfig(self.geometry, self.tolerances, self.convention, self.coverage_factor,
-                         None if covariance is None else np.asarray(covariance, dtype=float))
+                         covariance)  # type: ignore[arg-type]
 
     def with_convention(self, convention: str, coverage_factor: float | None = None
                         ) -> CmmConfig:
         """A copy with another tolerance convention (keeps a full covariance)."""
         return CmmConfig(self.geometry, self.tolerances, convention,  # type: ignore[arg-type]
                          self.coverage_factor if coverage_factor is None else coverage_factor,
-                         self.covariance)
+                         None if self.covariance is None else self.lambda_p)  # type: ignore[arg-type]
 
 
 def parse_covariance(value: Any) -> NDArray[np.float64]:
@@ -142,11 +160,24 @@ def parse_covariance(value: Any) -> NDArray[np.float64]:
 
     Finite, symmetric (relative 1e-9), positive semi-definite, non-negative variances.
 
+    Returns
+    -------
+    (15, 15) float array
+        Symmetrised.
+
     Raises
     ------
     ConfigError
         Naming ``tolerance.covariance`` and what is wrong.
     """
+    return np.array(parse_parameter_covariance(value).matrix)
+
+
+def parse_parameter_covariance(value: Any) -> ParameterCovariance:
+    """:func:`parse_covariance` as a :class:`ParameterCovariance` (one validation; a
+    ParameterCovariance is returned as it is)."""
+    if isinstance(value, ParameterCovariance):
+        return value
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
@@ -165,7 +196,7 @@ def parse_covariance(value: Any) -> NDArray[np.float64]:
         raise ConfigError('tolerance.covariance must be symmetric (entry [i*15+j] = [j*15+i])')
     arr = 0.5 * (arr + arr.T)
     try:
-        return validate_parameter_covariance(arr)
+        return ParameterCovariance(arr)
     except GeometryError as exc:
         raise ConfigError(f'tolerance.covariance: {exc}') from None
 
@@ -187,7 +218,7 @@ def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None
             geo[key[len('geometry.'):]] = value
         elif key == 'tolerance.covariance':
             cov = None if value is None or (hasattr(value, '__len__') and len(value) == 0) \
-                else parse_covariance(value)
+                else parse_parameter_covariance(value)
         elif key == 'tolerance.convention':
             convention = str(value)
         elif key == 'tolerance.coverage_factor':
@@ -200,7 +231,7 @@ def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None
             tol[key[len('tolerance.'):]] = value
     geometry = Geometry.from_dict(geo, base=base, name=name or base.name)
     return CmmConfig(geometry, Tolerances.from_dict(tol), convention, k,  # type: ignore[arg-type]
-                     cov)
+                     cov)  # type: ignore[arg-type]
 
 
 def read_ros_parameters(path: str | Path, node_name: str | None = None) -> dict[str, Any]:

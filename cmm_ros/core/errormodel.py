@@ -24,9 +24,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import Geometry, GeometryError
+from .geometry import Geometry
 from .kinematics import KinematicsError, _forward_block, _forward_into, as_points, forward_ab
-from .layout import N_LEGS, N_PARAMS, PARAMETER_NAMES, leg_block_indices
+from .layout import N_LEGS, N_PARAMS, leg_block_indices
+from .parameter_covariance import ParameterCovariance, as_parameter_covariance
 
 __all__ = [
     'SingularConfigurationError',
@@ -34,6 +35,7 @@ __all__ = [
     'leg_jacobian',
     'output_covariance',
     'validate_parameter_covariance',
+    'ParameterCovariance',
     'machine_covariance',
     'principal_sigma',
     'K95_3D',
@@ -177,33 +179,15 @@ def leg_jacobian(points: Any, geometry: Geometry) -> FloatArray:
 def validate_parameter_covariance(cov: Any) -> FloatArray:
     """Check a parameter covariance: (15,) variances or a (15, 15) symmetric PSD matrix.
 
+    The checks of :class:`~cmm_ros.core.parameter_covariance.ParameterCovariance`;
+    kernels take that type (or build it once) so that a diagonal one stays diagonal.
+
     Returns
     -------
     (15, 15) float array
+        A new (writable) dense matrix.
     """
-    try:
-        arr = np.asarray(cov, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise GeometryError(f'parameter covariance must be numeric, got {cov!r}') from exc
-    if arr.shape == (N_PARAMS,):
-        arr = np.diag(arr)
-    if arr.shape != (N_PARAMS, N_PARAMS):
-        raise GeometryError(
-            f'parameter covariance must be (15,) variances or (15, 15), got {arr.shape}')
-    if not np.isfinite(arr).all():
-        raise GeometryError('parameter covariance must be finite')
-    if not np.allclose(arr, arr.T, rtol=1e-10, atol=0.0):
-        raise GeometryError('parameter covariance must be symmetric')
-    diag = np.diag(arr)
-    if (diag < 0).any():
-        i = int(np.flatnonzero(diag < 0)[0])
-        raise GeometryError(f'variance of {PARAMETER_NAMES[i]} is negative: {diag[i]!r}')
-    scale = np.sqrt(np.outer(np.maximum(diag, 0), np.maximum(diag, 0)))
-    with np.errstate(invalid='ignore', divide='ignore'):
-        corr = np.where(scale > 0, arr / np.where(scale > 0, scale, 1.0), 0.0)
-    if np.linalg.eigvalsh(corr).min() < -1e-9:
-        raise GeometryError('parameter covariance is not positive semi-definite')
-    return arr
+    return np.array(as_parameter_covariance(cov).matrix)
 
 
 def output_covariance(points: Any, geometry: Geometry, param_cov: Any) -> FloatArray:
@@ -214,7 +198,7 @@ def output_covariance(points: Any, geometry: Geometry, param_cov: Any) -> FloatA
     points : (3,) or (N, 3) array_like, m
     geometry : Geometry
         Nominal geometry the Jacobian is evaluated with.
-    param_cov : (15,) or (15, 15) array_like
+    param_cov : (15,) or (15, 15) array_like, or ParameterCovariance
         Parameter variances or full (correlated) covariance, canonical order.
 
     Returns
@@ -222,12 +206,11 @@ def output_covariance(points: Any, geometry: Geometry, param_cov: Any) -> FloatA
     (3, 3) or (N, 3, 3) float array, m^2
         Full covariance (correlations between x, y, z kept).
     """
-    lam = validate_parameter_covariance(param_cov)
+    lam = as_parameter_covariance(param_cov)
     pts, single = as_points(points)
-    diagonal = np.count_nonzero(lam - np.diag(np.diag(lam))) == 0
     with np.errstate(divide='ignore', invalid='ignore'):  # singular points raise below
-        cov, bad = _covariance(pts, _LegConstants(geometry), np.diag(lam)[_LEG_BLOCKS],
-                               None if diagonal else _machine_form(geometry, lam))
+        cov, bad = _covariance(pts, _LegConstants(geometry), lam.leg_blocks(),
+                               None if lam.is_diagonal else _machine_form(geometry, lam.matrix))
     if bad.any():
         idx = np.flatnonzero(bad)
         raise SingularConfigurationError(
@@ -431,7 +414,7 @@ def machine_covariance(geometry: Geometry, param_cov: Any) -> FloatArray:
     Parameters
     ----------
     geometry : Geometry
-    param_cov : (15,) or (15, 15) array_like
+    param_cov : (15,) or (15, 15) array_like, or ParameterCovariance
         Canonical parameter variances or covariance.
 
     Returns
@@ -439,7 +422,7 @@ def machine_covariance(geometry: Geometry, param_cov: Any) -> FloatArray:
     (9, 9) float array, m^2
         In leg-block order ``a1 b1 o1 a2 b2 o2 a3 b3 o3``.
     """
-    return _machine_form(geometry, validate_parameter_covariance(param_cov))
+    return _machine_form(geometry, as_parameter_covariance(param_cov).matrix)
 
 
 def _machine_form(geometry: Geometry, lam: FloatArray) -> FloatArray:
@@ -545,13 +528,15 @@ class KinematicsModel:
     ----------
     geometry : Geometry
         Nominal geometry.
-    param_cov : (15,) or (15, 15) array_like
-        Parameter variances or covariance (canonical order), validated once.
+    param_cov : (15,) or (15, 15) array_like, or ParameterCovariance
+        Parameter variances or covariance (canonical order), validated once (not again
+        when already a ParameterCovariance).
     range_margin : float, m
         Accepted excess of a physical leg beyond [l_min, l_max].
 
     Attributes
     ----------
+    lambda_p : ParameterCovariance
     lo, hi : float, m
         Accepted range of a physical leg length.
     diagonal : bool
@@ -562,15 +547,14 @@ class KinematicsModel:
         if not (math.isfinite(range_margin) and range_margin >= 0.0):
             raise ValueError(f'range_margin must be finite and >= 0 m, got {range_margin!r}')
         self.geometry = geometry
-        self.param_cov = validate_parameter_covariance(param_cov)
-        lam = self.param_cov
-        self.diagonal = bool(np.count_nonzero(lam - np.diag(np.diag(lam))) == 0)
+        self.lambda_p = lam = as_parameter_covariance(param_cov)
+        self.diagonal = lam.is_diagonal
         self.a, self.b = geometry.joint_offsets()
         self.offset = np.asarray(geometry.leg_offset, dtype=float)
         self.lo = float(geometry.l_min - range_margin)
         self.hi = float(geometry.l_max + range_margin)
         self._consts = _LegConstants(geometry)
-        self._var = np.diag(lam)[_LEG_BLOCKS]  # (3, 5)
+        self._var = lam.leg_blocks()  # (3, 5)
         c = self._consts
         a, b = (float(v) for v in self.a), (float(v) for v in self.b)
         a1, a2, a3 = a
@@ -596,15 +580,30 @@ class KinematicsModel:
         self._legs = tuple(legs)
         self._d2 = float(c.d2)
         # full Lambda_p: its (9, 9) form over (a_i, b_i, o_i), the same for every sample
-        self.machine_cov = machine_covariance(geometry, lam)
-        lm = self.machine_cov
-        self._full_blocks = tuple(
-            (i, j, 1.0 if i == j else 2.0,
-             tuple(float(v) for v in lm[3 * i:3 * i + 3, 3 * j:3 * j + 3].reshape(-1)))
-            for i in range(3) for j in range(i, 3))
+        # (a diagonal one is never densified for it: machine_cov is then made on request)
+        self._machine_cov: FloatArray | None = None
+        self._full_blocks: tuple[tuple[int, int, float, tuple[float, ...]], ...] = ()
+        if not self.diagonal:
+            lm = self.machine_cov
+            self._full_blocks = tuple(
+                (i, j, 1.0 if i == j else 2.0,
+                 tuple(float(v) for v in lm[3 * i:3 * i + 3, 3 * j:3 * j + 3].reshape(-1)))
+                for i in range(3) for j in range(i, 3))
         self._w = tuple((float(c.wx[i]), float(c.wy[i]), float(c.alpha[i]), float(c.beta[i]),
                          float(c.gamma[i]), float(c.a[i]), float(c.b[i])) for i in range(3))
         self._kernel: _DiagonalKernel | None = None  # scratch of solve_into, made on first use
+
+    @property
+    def param_cov(self) -> FloatArray:
+        """(15, 15) Lambda_p (read-only)."""
+        return self.lambda_p.matrix
+
+    @property
+    def machine_cov(self) -> FloatArray:
+        """(9, 9) machine form of Lambda_p (:func:`machine_covariance`), made once."""
+        if self._machine_cov is None:
+            self._machine_cov = _machine_form(self.geometry, self.lambda_p.matrix)
+        return self._machine_cov
 
     # ------------------------------------------------------------------ batch
     def forward(self, legs: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
