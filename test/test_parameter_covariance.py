@@ -1,4 +1,4 @@
-"""ParameterCovariance: diagonal or full Lambda_p, validated once, a diagonal one never densified."""
+"""ParameterCovariance: diagonal or full Lambda_p, validated once, diagonal never densified."""
 
 from __future__ import annotations
 

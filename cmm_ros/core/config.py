@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from .geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
 from .layout import N_PARAMS
 from .parameter_covariance import ParameterCovariance
+from .parameter_names import NODE_PARAMETERS, is_declared
 from .yaml_io import read_yaml
 
 __all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
@@ -234,11 +235,27 @@ def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None
                      cov)  # type: ignore[arg-type]
 
 
-def read_ros_parameters(path: str | Path, node_name: str | None = None) -> dict[str, Any]:
+def read_ros_parameters(path: str | Path, node_name: str | None = None, *,
+                        check_names: bool = True) -> dict[str, Any]:
     """Read a ROS 2 parameters YAML file into a flat dictionary.
 
     Merges the ``/**`` section with the section of ``node_name`` (if given), the way
-    rcl does. Raises :class:`ConfigError` with the file name for malformed files.
+    rcl does.
+
+    Parameters
+    ----------
+    path : path
+    node_name : str, optional
+    check_names : bool
+        Refuse a key that no node of the stack declares (in the merged sections and in
+        the section of any of the stack's nodes): rclpy would silently ignore it, so a
+        typo (``geometry.l_maxx``, ``guard.sigma_mx``) would go unnoticed
+        (:mod:`cmm_ros.core.parameter_names`).
+
+    Raises
+    ------
+    ConfigError
+        With the file name, for malformed files and unknown keys (named).
     """
     path = Path(path)
     doc = read_yaml(path, 'parameters file', ConfigError)
@@ -252,9 +269,28 @@ def read_ros_parameters(path: str | Path, node_name: str | None = None) -> dict[
             raise ConfigError(f'parameters file {path}: section {section!r} has no '
                               'ros__parameters mapping')
         flat.update(_flatten(body['ros__parameters']))
+    if check_names:
+        _check_names(path, doc)
     if not flat:
         raise ConfigError(f"parameters file {path} has no '/**' ros__parameters section")
     return flat
+
+
+def _check_names(path: Path, doc: Mapping[str, Any]) -> None:
+    """ConfigError naming the first key of a stack section that no node declares."""
+    ours = set(NODE_PARAMETERS) - {'shared'}
+    for section, body in doc.items():
+        node = str(section).rsplit('/', 1)[-1]
+        if section != '/**' and node not in ours:
+            continue  # another package's node: not ours to judge
+        if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
+            raise ConfigError(f'parameters file {path}: section {section!r} has no '
+                              'ros__parameters mapping')
+        for key in _flatten(body['ros__parameters']):
+            if not is_declared(key):
+                raise ConfigError(f'parameters file {path}: unknown parameter {key!r} in '
+                                  f'section {section!r}: no node of cmm_ros declares it '
+                                  '(a typo? declared names: docs/nodes.md)')
 
 
 def _flatten(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:

@@ -64,11 +64,13 @@ def node_specs(nominal: Geometry | None = None) -> list[ParamSpec]:
                   'joint_states (0 = none)', '', 0, 100_000_000, read_only=True),
         ParamSpec('max_samples', 0, 'stop publishing after this many sample periods '
                   '(published + skipped; 0 = never): exact counts for tests and benchmarks',
-                  '', 0, 2**62, read_only=True),
+                  '', 0, 2**62, read_only=True,
+                  doc='Then `state` on /diagnostics becomes `done`.'),
         ParamSpec('wait_for_subscribers', 0, 'start the sample clock only once the data '
                   'topic (joint_states, or joint_states_block in block mode) has this many '
                   'matched subscriptions (0 = at once): no sample is published unheard',
-                  '', 0, 1000, read_only=True),
+                  '', 0, 1000, read_only=True,
+                  doc='Until then /diagnostics says `state: waiting_for_subscribers`.'),
         ParamSpec('qos.block_depth', 100, 'history depth of joint_states_block (RELIABLE; '
                   'blocks)', '', 1, 10000, read_only=True),
         ParamSpec('hardware_id', 'cmm-sim-interferometer', 'hardware_id in /diagnostics',
@@ -80,12 +82,15 @@ def node_specs(nominal: Geometry | None = None) -> list[ParamSpec]:
         ParamSpec('simulator.true_geometry', 'drawn',
                   'drawn: nominal + uniform deviations within the tolerances; nominal; '
                   'explicit: simulator.true.*', read_only=True,
-                  choices=('drawn', 'nominal', 'explicit')),
+                  choices=('drawn', 'nominal', 'explicit'),
+                  doc='Drawn: a uniform deviation within +-eps of every parameter and of the '
+                      'leg zero offsets (`core.simulator.draw_true_geometry`).'),
         *[ParamSpec(s.name, s.default, s.description, s.unit, s.low, s.high, read_only=True)
           for s in geometry_specs('simulator.true.', nominal,
                                   'true geometry (simulator.true_geometry = explicit)')],
         ParamSpec('simulator.initial_position', [0.0, 0.0, 0.4],
-                  'true probe position at start', 'm', -10.0, 10.0, read_only=True),
+                  'true probe position at start', 'm', -10.0, 10.0, read_only=True,
+                  doc='Must be reachable with the true geometry.'),
         ParamSpec('simulator.max_speed', 0.05, 'platform speed towards the target', 'm/s',
                   1e-6, 1.0),
         ParamSpec('simulator.noise_sigma', 1e-9, 'white noise per reading (1 sigma)', 'm',

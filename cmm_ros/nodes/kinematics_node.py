@@ -107,27 +107,39 @@ def node_specs() -> list[ParamSpec]:
         ParamSpec('max_future', 5.0, 'refuse a sample (reason future) stamped more than this '
                   'ahead of the node clock, whatever max_sample_age; 0 = off (then one '
                   'sample stamped far ahead blocks every later one as stamp_backwards)', 's',
-                  0.0, 3600.0, safety=True),
+                  0.0, 3600.0, safety=True,
+                  doc='5 s: far above any clock offset between hosts synchronised by NTP/PTP '
+                      'and any delivery delay, far below a wrong stamp that would block the '
+                      'stream; 0 is not recommended.'),
         ParamSpec('stream.rate_hz', 0.0, 'rate of the driver\'s stamp grid, for counting '
                   'missing samples (samples_missing); 0 = learn it from the stream', 'Hz',
-                  0.0, 1e7, read_only=True),
+                  0.0, 1e7, read_only=True,
+                  doc='Learnt: the smallest step of the first 16 steps.'),
         ParamSpec('max_sample_age', 0.0, 'refuse a sample (reason stale) whose stamp is further '
                   'than this from the node clock (ROS time, so /clock under use_sim_time); '
                   '0 = off, the default, so that bag replays without /clock and synthetic '
                   'stamps are processed; a live machine sets e.g. 1.0', 's', 0.0, 3600.0,
-                  safety=True),
+                  safety=True,
+                  doc='`cmm session` (live) uses 1.0; for replays run `bag_replay` with '
+                      '`/clock` and `use_sim_time:=true`.'),
         ParamSpec('hardware_id', 'cmm-kinematics', 'hardware_id in /diagnostics',
                   read_only=True),
         ParamSpec('wait_for_subscribers', 0, 'take no sample until probe/point and probe/pose '
                   'each have at least this many matched subscriptions (e.g. 1 for a '
                   'recorder), so that a (re)started node publishes nothing a known '
-                  'subscriber misses; 0 = start at once', '', 0, 100, read_only=True),
+                  'subscriber misses; 0 = start at once', '', 0, 100, read_only=True,
+                  doc='A node (re)started beside a running recorder otherwise publishes its '
+                      'first ~0.1-1 s of points before the recorder\'s reader has matched '
+                      'them, and those points are lost. While it waits, /diagnostics says '
+                      '`state: waiting_for_subscribers`.'),
         ParamSpec('wait_for_subscribers_timeout', 30.0, 'after this long without them, start '
                   'anyway, with a warning and started_without_subscribers in /diagnostics',
                   's', 0.0, 3600.0, read_only=True),
         ParamSpec('noise_sigma', 1e-9, 'interferometer noise per reading (1 sigma, random, '
                   'independent per sample); its part J_l diag(noise_sigma^2) J_l^T is added to '
-                  'the systematic J Lambda_p J^T on probe/pose', 'm', 0.0, 1e-6),
+                  'the systematic J Lambda_p J^T on probe/pose', 'm', 0.0, 1e-6,
+                  doc='Set it to the head\'s noise (the simulator\'s `simulator.noise_sigma`); '
+                      '0 publishes the systematic part only.'),
         ParamSpec('block.enabled', False, 'batched mode: also subscribe joint_states_block '
                   'and publish probe/points_block (off: those topics are not advertised)',
                   read_only=True),

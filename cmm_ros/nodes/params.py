@@ -9,6 +9,11 @@ cross-field consistency goes through :func:`cmm_ros.core.config.config_from_para
 
 - At start, an invalid value raises :class:`ParameterError` naming the parameter;
   :func:`cmm_ros.nodes.run_node` prints it and exits with status 2.
+- So does an override (``--params-file``, ``-p``, ``parameter_overrides``) that no node of
+  the stack declares (a typo such as ``geometry.l_maxx``), logged as an ERROR: rclpy
+  would keep it unused without a word. Keys another node declares (``guard.*`` in the
+  shared ``/**`` section of config/cmm.yaml) pass (:mod:`cmm_ros.core.parameter_names`,
+  generated from the node specs by :mod:`cmm_ros.nodes.param_table`).
 - Integers are accepted for double parameters (``-p rate_hz:=1000``, ``l_max: 1`` in a
   YAML file, ``ros2 param set ... 500``): rclpy's types are strict, so integer
   overrides of a double (or double array) parameter are converted before it is declared,
@@ -45,6 +50,7 @@ from rclpy.parameter import Parameter
 
 from ..core.config import CmmConfig, config_from_parameters
 from ..core.geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
+from ..core.parameter_names import is_declared
 
 __all__ = ['ParamSpec', 'ParameterError', 'NodeParameters', 'shared_specs', 'geometry_specs']
 
@@ -58,7 +64,9 @@ class ParamSpec:
     """One parameter: name, default (its type is the parameter's type), description.
 
     ``low``/``high`` bound a number or every element of a number array (inclusive);
-    ``choices`` lists the allowed strings; ``unit`` is appended to the description.
+    ``choices`` lists the allowed strings; ``unit`` is appended to the description;
+    ``doc`` is extra text for the generated table of docs/nodes.md only
+    (:mod:`cmm_ros.nodes.param_table`).
     """
 
     name: str
@@ -72,6 +80,8 @@ class ParamSpec:
     #: A safety limit or the geometry it is computed from: locked at start unless
     #: ``allow_live_changes`` (and always shown on /diagnostics).
     safety: bool = False
+    #: Extra explanation for the documentation table (not in the ROS descriptor).
+    doc: str = ''
 
     def descriptor(self) -> ParameterDescriptor:
         text = self.description + (f' [{self.unit}]' if self.unit else '')
@@ -131,7 +141,7 @@ def geometry_specs(prefix: str, base: Geometry, what: str) -> list[ParamSpec]:
                   f'{what}: interferometer zero offsets (physical = reading + offset)', 'm',
                   -1.0, 1.0),
         ParamSpec(f'{prefix}l_min', g['l_min'], f'{what}: shortest physical leg length', 'm',
-                  1e-3, 10.0),
+                  1e-3, 10.0, doc=f'Must be < {prefix}l_max.'),
         ParamSpec(f'{prefix}l_max', g['l_max'], f'{what}: longest physical leg length', 'm',
                   1e-3, 10.0),
     ]
@@ -152,21 +162,24 @@ def shared_specs(base: Geometry) -> list[ParamSpec]:
         ParamSpec('tolerance.frame_radius', t['frame_radius'], 'tolerance of Rf_i', 'm',
                   0.0, 1e-2),
         ParamSpec('tolerance.platform_angle', t['platform_angle'], 'tolerance of thp_i', 'rad',
-                  0.0, 0.1),
+                  0.0, 0.1, doc='Default 0.0005 deg.'),
         ParamSpec('tolerance.frame_angle', t['frame_angle'], 'tolerance of thf_i', 'rad',
-                  0.0, 0.1),
+                  0.0, 0.1, doc='Default 0.0005 deg.'),
         ParamSpec('tolerance.convention', 'rectangular',
                   'tolerance to sigma: rectangular (sigma = eps / sqrt 3, GUM 4.3.7: a machine '
                   'built anywhere within +-eps; the live default, chosen by the coverage test) '
                   'or normal (sigma = eps / k, the source: k = 3)',
-                  choices=('normal', 'rectangular')),
+                  choices=('normal', 'rectangular'), doc='See docs/uncertainty.md.'),
         ParamSpec('tolerance.coverage_factor', 3.0, 'k of the normal convention', '',
                   1e-3, 100.0),
         ParamSpec('tolerance.covariance', None,
                   'full 15 x 15 parameter covariance, 225 values row-major in canonical order '
                   '(l1..3 Rp1..3 Rf1..3 thp1..3 thf1..3; m^2, m rad, rad^2), e.g. written by '
                   'cmm calibrate; when set it replaces the tolerances\' diagonal covariance. '
-                  'Must be finite, symmetric, positive semi-definite', '', -1.0, 1.0),
+                  'Must be finite, symmetric, positive semi-definite', '', -1.0, 1.0,
+                  doc='`cmm calibrate --out F.yaml` writes the posterior. Published per message '
+                      'and in batched mode (`KinematicsModel.solve_one` / `solve_into`, through '
+                      'its 9 x 9 form over (a_i, b_i, o_i)).'),
     ]
     return _safety(geometry_specs('geometry.', base, 'nominal geometry') + tol)
 
@@ -178,7 +191,8 @@ ALLOW_LIVE_SPEC = ParamSpec(
 
 PRESET_SPEC = ParamSpec('preset', 'design',
                         'base parameter set; geometry.* values override it', read_only=True,
-                        choices=tuple(sorted(PRESETS)))
+                        choices=tuple(sorted(PRESETS)),
+                        doc='The defaults of geometry.* come from it.')
 
 
 class NodeParameters:
@@ -221,15 +235,15 @@ class NodeParameters:
         all_specs = [ALLOW_LIVE_SPEC, *shared_specs(base), *specs]
         for spec in all_specs:
             self.specs[spec.name] = spec
-        overrides = getattr(node, '_parameter_overrides', None)
-        if isinstance(overrides, dict):  # rclpy keeps the overrides here until declared
-            for name, param in list(overrides.items()):
-                known = self.specs.get(name)
-                if known is not None:
-                    overrides[name] = _as_double(known, param)
+        overrides = _overrides(node)
+        for name, param in list(overrides.items()):
+            known = self.specs.get(name)
+            if known is not None:
+                overrides[name] = _as_double(known, param)
         node.add_pre_set_parameters_callback(self._pre_set)
         for spec in all_specs:
             self._declare(spec)
+        self._refuse_unknown(overrides)
         self.allow_live_changes = bool(self.values['allow_live_changes'])
         #: Accepted live changes so far, and the last one (``name: old -> new``).
         self.changes = 0
@@ -238,6 +252,17 @@ class NodeParameters:
         self._pending: tuple[dict[str, Any], CmmConfig] | None = None
         node.add_on_set_parameters_callback(self._on_set)
         node.add_post_set_parameters_callback(self._post_set)
+
+    def _refuse_unknown(self, overrides: Mapping[str, Parameter]) -> None:
+        """ParameterError (and an ERROR log line) for an override nobody declares."""
+        unknown = sorted(n for n in overrides
+                         if not self._node.has_parameter(n) and not is_declared(n))
+        if unknown:
+            more = f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1 else ''
+            msg = (f'{unknown[0]}: unknown parameter, no node of cmm_ros declares it{more}; '
+                   'a typo? (declared names: docs/nodes.md)')
+            self._node.get_logger().error(f'invalid parameter {msg}')
+            raise ParameterError(msg)
 
     def _declare(self, spec: ParamSpec) -> None:
         # default None: a statically typed double array that may stay unset
@@ -325,6 +350,20 @@ class NodeParameters:
                 out[f'param.{name}'] = (' '.join(repr(float(x)) for x in v)
                                         if isinstance(v, list) else v)
         return out
+
+
+def _overrides(node: Node) -> dict[str, Parameter]:
+    """The node's parameter overrides (params files, ``-p``, ``parameter_overrides``).
+
+    rclpy has no public accessor: ``Node._parameter_overrides`` is where it keeps them
+    until they are declared (Jazzy, rclpy/node.py); test_param_table.py fails if that
+    changes, instead of typos going unnoticed again.
+    """
+    overrides = getattr(node, '_parameter_overrides', None)
+    if not isinstance(overrides, dict):
+        raise RuntimeError('rclpy.node.Node._parameter_overrides is gone: cmm_ros cannot '
+                           'check parameter overrides (see cmm_ros/nodes/params.py)')
+    return overrides
 
 
 def _as_double(spec: ParamSpec, param: Parameter) -> Parameter:

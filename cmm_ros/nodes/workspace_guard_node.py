@@ -71,11 +71,11 @@ def _polled_subscription(node: Node, msg_type: Any, topic: str, qos: Any) -> Any
 def node_specs() -> list[ParamSpec]:
     """This node's own parameters."""
     return [
-        # 1.75 um: with the live default (rectangular, sigma = eps / sqrt 3) the envelope's
-        # core is 1.58-1.72 um and its corners 1.82-1.91 um (1 um went with eps = 3 sigma)
         ParamSpec('guard.sigma_max', 1.75e-6, 'limit on the largest principal standard deviation '
                   'sqrt(lambda_max) of the predicted position covariance', 'm', 1e-12, 1.0,
-                  safety=True),
+                  safety=True,
+                  doc='1.75 um: with the rectangular default the envelope core is 1.58-1.72 um, '
+                      'its corners 1.82-1.91 um; 1e-6 went with the source\'s k = 3.'),
         ParamSpec('guard.max_cone_angle', 0.0, 'spherical joint cone angle limit (angle between '
                   'a leg and the z-axis); 0 = no limit', 'rad', 0.0, 1.5, safety=True),
         ParamSpec('guard.frame_margin', 0.0, 'minimum distance of the target from the frame '
