@@ -167,3 +167,20 @@ def test_executable_logs_error_and_exits_2(tmp_path, key, value) -> None:
     lines = res.stderr.strip().splitlines()
     assert any('[ERROR]' in ln and key in ln for ln in lines), res.stderr
     assert lines[-1].startswith(f'kinematics_node: invalid parameter {key}: unknown parameter')
+
+
+def test_config_dict_round_trip_uses_the_shared_names() -> None:
+    import numpy as np
+
+    from cmm_ros.core.config import CmmConfig, config_from_parameters
+    shared = {s.name: s for s in param_table.shared()}
+    cfg = CmmConfig(convention='rectangular')
+    params = cfg.to_parameters()
+    assert set(params) == set(shared) - {'allow_live_changes', 'tolerance.covariance'}
+    for key, value in params.items():
+        assert value == shared[key].default, key       # the live defaults are the specs'
+    assert config_from_parameters(params) == cfg
+    full = cfg.with_covariance(np.diag(cfg.sigma ** 2) * 1.5)
+    assert 'tolerance.covariance' in full.to_parameters()
+    back = config_from_parameters(full.to_parameters())
+    np.testing.assert_array_equal(back.covariance, full.covariance)
