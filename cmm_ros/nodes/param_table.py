@@ -41,6 +41,12 @@ NODES: dict[str, str] = {
     'workspace_guard_node': 'cmm_ros.nodes.workspace_guard_node',
     'viz_node': 'cmm_ros.nodes.viz_node',
 }
+#: Nodes that join the table as soon as their module defines ``node_specs()`` (then
+#: docs/nodes.md needs their ``<!-- params:NAME -->`` markers and ``--write``).
+for _name, _module in (('session_recorder', 'cmm_ros.nodes.recorder_node'),
+                       ('bag_replay', 'cmm_ros.nodes.replay_node')):
+    if hasattr(importlib.import_module(_module), 'node_specs'):
+        NODES[_name] = _module
 
 #: Parameters rclpy declares on every node itself.
 ROS_PARAMETERS: tuple[str, ...] = ('use_sim_time', 'start_type_description_service')
