@@ -184,3 +184,11 @@ def test_config_dict_round_trip_uses_the_shared_names() -> None:
     assert 'tolerance.covariance' in full.to_parameters()
     back = config_from_parameters(full.to_parameters())
     np.testing.assert_array_equal(back.covariance, full.covariance)
+
+
+def test_missing_rclpy_overrides_attribute_is_loud() -> None:
+    from types import SimpleNamespace
+
+    from cmm_ros.nodes.params import _overrides
+    with pytest.raises(RuntimeError, match='_parameter_overrides'):
+        _overrides(SimpleNamespace())   # type: ignore[arg-type]
