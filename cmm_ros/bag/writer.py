@@ -261,6 +261,29 @@ class BagWriter:
             os.fsync(self._file.fileno())
         self._last_flush = time.monotonic()
 
+    def add_metadata(self, name: str, record: Mapping[str, str]) -> None:
+        """Write one MCAP metadata record ``name`` (str -> str, as MCAP requires).
+
+        The names this writer writes itself (``cmm_ros.session``, ``rosbag2``) are refused,
+        so are non-string keys or values and a closed file.
+
+        Raises
+        ------
+        BagWriteError
+            The file is closed, ``name`` is reserved or empty, or ``record`` is not
+            a str -> str mapping.
+        """
+        self._check_open()
+        if not isinstance(name, str) or not name:
+            raise BagWriteError(f'metadata record name must be a non-empty str, got {name!r}')
+        if name in (SESSION_METADATA_NAME, ROSBAG2_METADATA_NAME):
+            raise BagWriteError(f'metadata record {name!r} is written by BagWriter itself')
+        bad = [k for k, v in record.items() if not (isinstance(k, str) and isinstance(v, str))]
+        if bad:
+            raise BagWriteError(f'metadata record {name!r}: keys and values must be str '
+                                f'(not at {bad[:3]!r})')
+        self._writer.add_metadata(name, dict(record))
+
     # ------------------------------------------------------------------ close
     def bag_metadata(self) -> dict[str, Any]:
         """The BagMetadata (version 9) mapping for what has been written so far."""

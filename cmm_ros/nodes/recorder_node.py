@@ -311,8 +311,7 @@ class SessionRecorder(Node):
             self._subs.clear()
             self._takers.clear()
             try:
-                # the writer (cmm_ros/bag) has no public call for extra records yet
-                self.writer._writer.add_metadata('cmm_ros.recording', self.loss_record())
+                self.writer.add_metadata('cmm_ros.recording', self.loss_record())
                 self.writer.close()
             except OSError as exc:
                 self._closed = False
