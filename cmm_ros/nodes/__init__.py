@@ -11,7 +11,17 @@ seen in 1 of 6 Ctrl-C stops of interferometer_node at 1 kHz). So ``run_node``
 initialises rclpy without its signal handlers and installs its own, which only sets a
 flag; the spin loop (``spin_once(timeout_sec=0.1)``) sees it between callbacks, and the
 executor, the node and then the context are shut down in that order. A second signal
-during the clean-up falls back to the default handlers.
+during the clean-up falls back to the default handlers. The handlers are installed
+first of all (before rclpy is even imported), so a signal while the executable is still
+starting up never ends in a KeyboardInterrupt traceback: before the node exists it ends
+the process with one line and status 128 + signal; during the node's construction it
+lets the construction finish and the node shut down cleanly (the recorder's file is
+finished).
+
+The tools (``session_recorder``, ``bag_replay``) use the same main with
+:class:`MainHooks`: their positional and flag command-line forms mapped onto their ROS
+parameters, their bad-input errors, the end of the run (a write error, the end of the
+bag) and their exit status.
 """
 
 from __future__ import annotations
@@ -21,9 +31,11 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-__all__ = ['run_node', 'prepare_process']
+__all__ = ['run_node', 'prepare_process', 'MainHooks', 'one_line']
+
 
 def prepare_process(prog: str, argv: Sequence[str] = ()) -> int | None:
     """Network profile and security check before ``rclpy.init``.
@@ -43,65 +55,157 @@ def prepare_process(prog: str, argv: Sequence[str] = ()) -> int | None:
     return None
 
 
-def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
-             prog: str, description: str) -> int:
-    """Run one node until Ctrl-C or shutdown; return the exit status.
+@dataclass(frozen=True)
+class MainHooks:
+    """What an executable adds to :func:`run_node`; the stack's measurement nodes use none.
+
+    Attributes
+    ----------
+    cli : callable (argv) -> list of rclpy.parameter.Parameter, optional
+        Parses the command line left after the ROS arguments (positional and flag forms;
+        it owns ``--help`` and exits as argparse does) and returns parameter overrides,
+        passed to the factory as ``parameter_overrides=``: so ``prog out.mcap`` is
+        ``prog --ros-args -p output:=out.mcap``. With ``cli`` there is no ``--executor``
+        option (the executor is ``executor``).
+    executor : str, optional
+        Executor kind (:func:`.executors.make_executor`); default: ``--executor``.
+    errors : tuple of exception types
+        Raised by the factory for bad input (an unwritable path, a damaged bag): printed
+        as one line ``{prog}: error: {exc}``, exit status 2.
+    started : callable (node) -> None, optional
+        After the node has been added to the executor, before the first spin.
+    poll : callable (node) -> bool, optional
+        After every ``spin_once`` (at most 0.1 s apart); True ends the run.
+    finish : callable (node) -> int, optional
+        After the run (poll, signal or shutdown), before ``destroy_node``; returns the
+        exit status (default 0).
+    """
+
+    cli: Callable[[Sequence[str]], list[Any]] | None = None
+    executor: str | None = None
+    errors: tuple[type[BaseException], ...] = ()
+    started: Callable[[Any], None] | None = None
+    poll: Callable[[Any], bool] | None = None
+    finish: Callable[[Any], int] | None = None
+
+
+NO_HOOKS = MainHooks()
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (rclpy's name errors span three)."""
+    text = ' '.join(ln.strip() for ln in str(exc).splitlines() if ln.strip())
+    return text or type(exc).__name__
+
+
+def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None, *,
+             prog: str, description: str, hooks: MainHooks = NO_HOOKS) -> int:
+    """Run one node until Ctrl-C, shutdown or ``hooks.poll``; return the exit status.
 
     Parameters
     ----------
     factory : callable
         Builds the node (after ``rclpy.init``); raises ``ParameterError`` for bad params.
+        Called with ``parameter_overrides=`` when ``hooks.cli`` is given.
     args : sequence of str, optional
-        Command line (default ``sys.argv``); ROS arguments follow ``--ros-args``.
+        Command line (default ``sys.argv``, program name first); ROS arguments follow
+        ``--ros-args``.
     prog, description : str
-        For ``--help``.
+        For ``--help`` and the error lines.
+    hooks : MainHooks
+        The executable's additions (command-line forms, exit status, ...).
+
+    Returns
+    -------
+    int
+        0; 2 for invalid arguments, parameters or ``hooks.errors``; ``hooks.finish``'s
+        status; 128 + signal number if SIGINT/SIGTERM came before the node existed.
     """
+    # first of all: a signal during the imports, rclpy.init or the node's construction
+    # sets the flag instead of raising KeyboardInterrupt somewhere in the middle
+    stop = threading.Event()
+    caught: list[int] = []
+    previous = _install_stop_handlers(stop, caught)
+    try:
+        return _run(factory, list(sys.argv if args is None else args), prog, description,
+                    hooks, stop, caught)
+    finally:
+        _restore_handlers(previous)
+
+
+def _run(factory: Callable[..., Any], argv: list[str], prog: str, description: str,
+         hooks: MainHooks, stop: threading.Event, caught: list[int]) -> int:
     import rclpy
-    from rclpy._rclpy_pybind11 import RCLError
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
 
     from .executors import EXECUTORS, make_executor
     from .params import ParameterError
+    from .rclpy_adapter import rcl_error
 
-    argv = list(sys.argv if args is None else args)
-    parser = argparse.ArgumentParser(
-        prog=prog, description=description,
-        epilog='ROS arguments: --ros-args --params-file config/cmm.yaml [-p name:=value] '
-               '[-r __ns:=/ns]; parameters are documented in docs/nodes.md.')
-    parser.add_argument('--executor', choices=EXECUTORS, default=EXECUTORS[0],
-                        help='rclpy executor (default: events, the cheapest per callback; '
-                             'see docs/performance.md)')
+    RCLError = rcl_error()
+    plain = remove_ros_args(argv)[1:]
+    kwargs: dict[str, Any] = {}
+    kind = hooks.executor
     try:
-        opts = parser.parse_args(remove_ros_args(argv)[1:])
+        if hooks.cli is not None:
+            kwargs['parameter_overrides'] = hooks.cli(plain)
+        else:
+            parser = argparse.ArgumentParser(
+                prog=prog, description=description,
+                epilog='ROS arguments: --ros-args --params-file config/cmm.yaml '
+                       '[-p name:=value] [-r __ns:=/ns]; parameters are documented in '
+                       'docs/nodes.md.')
+            if kind is None:
+                parser.add_argument('--executor', choices=EXECUTORS, default=EXECUTORS[0],
+                                    help='rclpy executor (default: events, the cheapest per '
+                                         'callback; see docs/performance.md)')
+            opts = parser.parse_args(plain)
+            kind = kind or opts.executor
+    except ParameterError as exc:
+        print(f'{prog}: invalid parameter {one_line(exc)}', file=sys.stderr)
+        return 2
+    kind = kind or EXECUTORS[0]
+    if stop.is_set():
+        return _interrupted(prog, caught)
+    try:
         status = prepare_process(prog, argv)
         if status is not None:
             return status
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except RCLError as exc:  # unreadable or malformed --params-file, bad --ros-args
-        print(f'{prog}: invalid ROS arguments or params file: {exc}', file=sys.stderr)
+        print(f'{prog}: invalid ROS arguments or params file: {one_line(exc)}',
+              file=sys.stderr)
         return 2
     node = None
     executor = None
-    stop = threading.Event()
-    previous = _install_stop_handlers(stop)
+    status = 0
     try:
         try:
-            node = factory()
+            node = factory(**kwargs)
         except ParameterError as exc:
-            print(f'{prog}: invalid parameter {exc}', file=sys.stderr)
+            print(f'{prog}: invalid parameter {one_line(exc)}', file=sys.stderr)
             return 2
-        executor = make_executor(opts.executor)
+        except hooks.errors as exc:
+            print(f'{prog}: error: {one_line(exc)}', file=sys.stderr)
+            return 2
+        executor = make_executor(kind)
         executor.add_node(node)
+        if hooks.started is not None and not stop.is_set():
+            hooks.started(node)
         # not executor.spin(): Jazzy's EventsExecutor.spin() busy-waits at 100 % CPU when
         # idle and does not return on shutdown; a bounded spin_once loop costs ~3 % idle
         while rclpy.ok() and not stop.is_set():
             executor.spin_once(timeout_sec=0.1)
+            if hooks.poll is not None and hooks.poll(node):
+                break
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         try:  # a second Ctrl-C during clean-up must not end in a traceback
+            if node is not None and hooks.finish is not None:
+                status = hooks.finish(node)
             if executor is not None:
                 executor.shutdown()
             if node is not None:
@@ -110,17 +214,28 @@ def run_node(factory: Callable[[], Any], args: Sequence[str] | None = None, *,
             pass
         finally:
             rclpy.try_shutdown()
-            _restore_handlers(previous)
-    return 0
+    if node is None and caught:
+        return _interrupted(prog, caught)
+    return status
 
 
-def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
-    """SIGINT/SIGTERM set ``stop`` (then restore the defaults, so a second one interrupts)."""
+def _interrupted(prog: str, caught: list[int]) -> int:
+    """Stopped by a signal before the node existed: nothing was done."""
+    signum = caught[0] if caught else signal.SIGINT
+    print(f'{prog}: interrupted ({signal.Signals(signum).name}) before the node started',
+          file=sys.stderr)
+    return 128 + int(signum)
+
+
+def _install_stop_handlers(stop: threading.Event, caught: list[int]) -> dict[int, Any]:
+    """SIGINT/SIGTERM set ``stop`` and append to ``caught`` (then restore the defaults,
+    so a second one interrupts)."""
     previous: dict[int, Any] = {}
     if threading.current_thread() is not threading.main_thread():
         return previous
 
     def handler(signum: int, frame: Any) -> None:
+        caught.append(signum)
         stop.set()
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -48,10 +48,9 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rclpy.exceptions import InvalidTopicNameException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from .. import wire
@@ -60,12 +59,17 @@ from ..bag.schemas import normalize_type
 from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter
 from ..wire import topic_types
-from .executors import make_executor
+from . import MainHooks, run_node
+from .params import ParameterError, ParamSpec
 from .qos import DEFAULT_DEPTH
-from .rclpy_adapter import MESSAGE_INFO_EXECUTOR, AdapterError, QueuedTaker
+from .rclpy_adapter import MESSAGE_INFO_EXECUTOR, AdapterError, QueuedTaker, rcl_error
 from .sequence import SequenceGaps, publisher_gids
+from .tool_params import ToolParameters, spec_overrides
 
-__all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics']
+__all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics',
+           'node_specs', 'cli_overrides']
+
+NAME = 'session_recorder'
 
 #: The stack's recorded topics and their types (the table is :data:`cmm_ros.wire.TOPICS`).
 STACK_TOPIC_TYPES: dict[str, str] = topic_types()
@@ -96,6 +100,29 @@ def parse_topics(specs: Iterable[str]) -> dict[str, str | None]:
     return out
 
 
+def node_specs() -> list[ParamSpec]:
+    """The recorder's parameters (all read-only; the command-line forms map onto them)."""
+    return [
+        ParamSpec('output', '', 'output .mcap file (required; positional argument of '
+                  'session_recorder); never written through a symbolic link', read_only=True),
+        ParamSpec('topics', list(DEFAULT_TOPICS), 'topics to record, NAME or '
+                  'NAME:pkg/msg/Type (relative names resolve in the node\'s namespace; a '
+                  'name without a type that is not the stack\'s is subscribed once the '
+                  'graph shows its type)', read_only=True),
+        ParamSpec('overwrite', False, 'replace an existing file or symbolic link (the link, '
+                  'never its target)', read_only=True),
+        ParamSpec('config', '', 'ROS 2 parameters file embedded as the session '
+                  'configuration (cmm_ros.session record); empty: none', read_only=True),
+        ParamSpec('flush_period', 0.5, 'close the open chunk at least this often (bounds '
+                  'what a killed recorder loses)', 's', 0.001, 3599.0, read_only=True),
+        ParamSpec('qos.depth', DEFAULT_DEPTH, 'subscription queue depth (RELIABLE); '
+                  'the stack\'s publishers keep as many', '', 1, 1000000, read_only=True),
+        ParamSpec('compression', 'zstd', 'chunk compression: zstd (smallest files), lz4 '
+                  '(about 2x cheaper per byte, for the batched high-rate mode), none',
+                  read_only=True, choices=('zstd', 'lz4', 'none')),
+    ]
+
+
 def recorder_qos(depth: int) -> QoSProfile:
     """What the recorder requests: RELIABLE, VOLATILE, KEEP_LAST ``depth``.
 
@@ -110,44 +137,75 @@ def recorder_qos(depth: int) -> QoSProfile:
 class SessionRecorder(Node):
     """Record topics raw to an MCAP file.
 
+    Every setting is a read-only ROS parameter (:func:`node_specs`: ``output``,
+    ``topics``, ``overwrite``, ``config``, ``flush_period``, ``qos.depth``,
+    ``compression``); an argument given here overrides the parameter (it is passed as a
+    parameter override), an argument left None keeps the parameter's value (its default,
+    or ``--ros-args -p`` / a params file).
+
     Parameters
     ----------
-    path : path
-        Output ``.mcap`` file (never overwritten unless ``overwrite``).
+    path : path, optional
+        Output ``.mcap`` file (never overwritten unless ``overwrite``); parameter
+        ``output``, required.
     topics : iterable of str, or mapping name -> type, optional
         Default :data:`DEFAULT_TOPICS`. Relative names resolve in the node's namespace.
     session_config : mapping, optional
-        Embedded as the ``cmm_ros.session`` metadata record.
-    depth : int
-        Subscription queue depth (default 1000 = ``qos.depth`` of the stack's publishers:
-        a deeper queue does not help once the publisher's history is the bound).
-    flush_period : float, s
-        Chunk flush period (bounds the loss of a killed recorder).
-    compression : {'zstd', 'lz4', 'none'}
+        Embedded as the ``cmm_ros.session`` metadata record (else the parameters file
+        named by the parameter ``config``, if any).
+    depth : int, optional
+        Subscription queue depth (parameter ``qos.depth``, default 1000 = ``qos.depth``
+        of the stack's publishers: a deeper queue does not help once the publisher's
+        history is the bound).
+    flush_period : float, s, optional
+        Chunk flush period (bounds the loss of a killed recorder; default 0.5 s).
+    compression : {'zstd', 'lz4', 'none'}, optional
         Chunk compression: zstd (default, smallest files), lz4 (about 2x cheaper per
         byte, for the batched high-rate mode), none (cheapest, largest).
-    overwrite : bool
+    overwrite : bool, optional
     node_name : str
     **kwargs
         Passed to ``Node`` (``context``, ``namespace``, ``parameter_overrides``...).
+
+    Raises
+    ------
+    ParameterError
+        An invalid parameter (``output`` empty, ``qos.depth`` out of range...).
+    ValueError, FileExistsError, BagWriteError
+        A bad topic name or type, or an output path that is refused.
     """
 
-    def __init__(self, path: str | Path, topics: Iterable[str] | Mapping[str, str | None]
-                 | None = None, session_config: Mapping[str, Any] | None = None, *,
-                 depth: int = DEFAULT_DEPTH, flush_period: float = 0.5, overwrite: bool = False,
-                 compression: str = 'zstd', node_name: str = 'session_recorder',
-                 **kwargs: Any):
+    def __init__(self, path: str | Path | None = None,
+                 topics: Iterable[str] | Mapping[str, str | None] | None = None,
+                 session_config: Mapping[str, Any] | None = None, *,
+                 depth: int | None = None, flush_period: float | None = None,
+                 overwrite: bool | None = None, compression: str | None = None,
+                 node_name: str = NAME, **kwargs: Any):
+        if isinstance(topics, Mapping):
+            topics = [f'{k}:{v}' if v else k for k, v in topics.items()]
+        if depth is not None and (isinstance(depth, bool) or not isinstance(depth, int)):
+            raise ParameterError(f'qos.depth must be an integer >= 1, got {depth!r}')
+        explicit = spec_overrides(node_specs(), {
+            'output': None if path is None else str(path),
+            'topics': None if topics is None else list(topics), 'qos.depth': depth,
+            'flush_period': flush_period, 'overwrite': overwrite,
+            'compression': compression})
+        kwargs['parameter_overrides'] = [*(kwargs.get('parameter_overrides') or []),
+                                         *explicit]
         super().__init__(node_name, **kwargs)
-        if topics is None:
-            wanted: dict[str, str | None] = dict(STACK_TOPIC_TYPES)
-        elif isinstance(topics, Mapping):
-            wanted = {k: (normalize_type(v) if v else STACK_TOPIC_TYPES.get(k))
-                      for k, v in topics.items()}
-        else:
-            wanted = parse_topics(topics)
-        if not isinstance(depth, int) or depth < 1:
-            raise ValueError(f'depth must be an integer >= 1, got {depth!r}')
-        self._depth = depth
+        self.params = ToolParameters(self, node_specs())
+        v = self.params.values
+        if not v['output']:
+            raise ParameterError('output: no output file given (session_recorder OUT.mcap, '
+                                 'or -p output:=OUT.mcap)')
+        path = Path(v['output'])
+        if session_config is None and v['config']:
+            session_config = _session_config(Path(v['config']))
+        overwrite = bool(v['overwrite'])
+        flush_period = float(v['flush_period'])
+        compression = str(v['compression'])
+        wanted = parse_topics(v['topics'])
+        self._depth = int(v['qos.depth'])
         # names and types checked before the file exists (no empty bag left behind)
         resolved = {self._resolve(name): t for name, t in wanted.items()}
         for type_name in resolved.values():
@@ -179,10 +237,9 @@ class SessionRecorder(Node):
             + (f', waiting for the type of {sorted(self._pending)}' if self._pending else ''))
 
     def _resolve(self, name: str) -> str:
-        from rclpy._rclpy_pybind11 import RCLError
         try:
             return self.resolve_topic_name(name)
-        except (RCLError, InvalidTopicNameException) as exc:
+        except (rcl_error(), InvalidTopicNameException) as exc:
             detail = str(exc).split(', at ')[0].removeprefix('failed to resolve name: ')
             raise ValueError(f'invalid topic name {name!r}: {detail}') from None
 
@@ -352,89 +409,88 @@ def _prepare_output(path: Path, overwrite: bool) -> None:
         raise BagWriteError(f'cannot replace {path}: {exc.strerror or exc}') from None
 
 
+def _session_config(path: Path) -> dict[str, Any]:
+    """The session configuration embedded from the parameters file ``path``."""
+    from ..bag.writer import make_session_config
+    from ..core.config import ConfigError, load_config
+    try:
+        return make_session_config(load_config(path), config_file=str(path))
+    except (ConfigError, ValueError) as exc:
+        raise ValueError(f'config {path}: {exc}') from None
+
+
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog='session_recorder',
-        description='Record the stack\'s topics (raw CDR) to a rosbag2-compatible MCAP file.')
-    p.add_argument('path', type=Path, help='output .mcap file')
+        prog=NAME,
+        description='Record the stack\'s topics (raw CDR) to a rosbag2-compatible MCAP file. '
+                    'Every option is also a ROS parameter: session_recorder OUT.mcap '
+                    '--topics a b = session_recorder --ros-args -p output:=OUT.mcap '
+                    '-p topics:=[a,b] (docs/nodes.md).',
+        epilog='Exit status: 0 complete; 1 partial (messages lost, counted from the '
+               'publishers\' sequence numbers, or a write error); 2 bad input.')
+    p.add_argument('path', type=Path, nargs='?', help='output .mcap file (parameter output)')
     p.add_argument('--topics', nargs='+', metavar='TOPIC[:TYPE]',
                    help=f'topics to record (default: {" ".join(DEFAULT_TOPICS)})')
-    p.add_argument('--overwrite', action='store_true', help='replace an existing file')
+    p.add_argument('--overwrite', action='store_true', default=None,
+                   help='replace an existing file')
     p.add_argument('--config', type=Path, metavar='FILE',
                    help='ROS 2 parameters file to embed as the session configuration')
-    p.add_argument('--flush-period', type=float, default=0.5, metavar='S',
+    p.add_argument('--flush-period', type=float, metavar='S',
                    help='close the open chunk at least this often (default 0.5 s)')
-    p.add_argument('--depth', type=int, default=DEFAULT_DEPTH,
-                   help=f'subscription queue depth (default {DEFAULT_DEPTH}, what the stack\'s '
-                        'publishers keep)')
-    p.add_argument('--compression', choices=('zstd', 'lz4', 'none'), default='zstd',
+    p.add_argument('--depth', type=int,
+                   help=f'subscription queue depth, parameter qos.depth (default '
+                        f'{DEFAULT_DEPTH}, what the stack\'s publishers keep)')
+    p.add_argument('--compression', choices=('zstd', 'lz4', 'none'),
                    help='chunk compression (default zstd; lz4 for the batched high-rate mode)')
     return p
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """``session_recorder BAG.mcap [--topics ...]``; SIGINT/SIGTERM finish the file."""
-    argv = list(sys.argv[1:] if args is None else args)
-    ros_args: list[str] = []
-    if '--ros-args' in argv:
-        i = argv.index('--ros-args')
-        argv, ros_args = argv[:i], argv[i:]
-    opts = _build_parser().parse_args(argv)
-    session = None
-    if opts.config is not None:
-        from ..bag.writer import make_session_config
-        from ..core.config import ConfigError, load_config
-        try:
-            session = make_session_config(load_config(opts.config),
-                                          config_file=str(opts.config))
-        except (ConfigError, ValueError) as exc:
-            print(f'session_recorder: error: --config {opts.config}: {exc}', file=sys.stderr)
-            return 2
-    # rclpy (Jazzy) installs SIGINT and SIGTERM handlers that shut the context down, so
-    # both end spin() with ExternalShutdownException/KeyboardInterrupt -> close() below.
-    from . import prepare_process
-    status = prepare_process('session_recorder', ros_args)  # loopback profile, security check
-    if status is not None:
-        return status
-    rclpy.init(args=['session_recorder', *ros_args])
-    node = None
+def cli_overrides(argv: Sequence[str]) -> list[Parameter]:
+    """The command-line forms (``OUT.mcap --topics a b --depth N ...``) as parameter
+    overrides; the ones not given are left to ``--ros-args`` and the defaults."""
+    opts = _build_parser().parse_args(list(argv))
+    return spec_overrides(node_specs(), {
+        'output': None if opts.path is None else str(opts.path), 'topics': opts.topics,
+        'overwrite': opts.overwrite, 'config': None if opts.config is None else str(opts.config),
+        'flush_period': opts.flush_period, 'qos.depth': opts.depth,
+        'compression': opts.compression})
+
+
+def _finish(node: SessionRecorder) -> int:
+    """Close the file and report: 0 complete, 1 partial (loss or write error)."""
+    counts = node.close()
     status = 0
-    try:
-        node = SessionRecorder(opts.path, opts.topics, session, depth=opts.depth,
-                               flush_period=opts.flush_period, overwrite=opts.overwrite,
-                               compression=opts.compression)
-        executor = make_executor(MESSAGE_INFO_EXECUTOR)  # message-info callbacks
-        executor.add_node(node)
-        while rclpy.ok() and node.error is None:  # a write error ends the recording
-            executor.spin_once(timeout_sec=0.1)
-    except (FileExistsError, BagWriteError, ValueError, OSError, AdapterError) as exc:
-        print(f'session_recorder: error: {exc}', file=sys.stderr)
-        return 2
-    except InvalidTopicNameException as exc:
-        print(f'session_recorder: error: invalid topic name: {str(exc).splitlines()[0]}',
-              file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            counts = node.close()
-            if node.error is not None:
-                print(f'session_recorder: error: {node.error}', file=sys.stderr)
-                status = 1
-            lost = node.lost
-            if lost:
-                status = 1
-                print(f'session_recorder: lost {sum(lost.values())} message(s) (publisher '
-                      'sequence gaps): ' + ', '.join(f'{t} {n}' for t, n in lost.items()))
-            else:
-                print('session_recorder: lost 0 messages (publisher sequence numbers '
-                      'contiguous)')
-            print(f'session_recorder: {"wrote" if status == 0 else "partial"} {node.path}: '
-                  + ', '.join(f'{t} {n}' for t, n in counts.items()), file=sys.stderr)
-            node.destroy_node()
-        rclpy.try_shutdown()
+    if node.error is not None:
+        print(f'{NAME}: error: {node.error}', file=sys.stderr)
+        status = 1
+    lost = node.lost
+    if lost:
+        status = 1
+        print(f'{NAME}: lost {sum(lost.values())} message(s) (publisher sequence gaps): '
+              + ', '.join(f'{t} {n}' for t, n in lost.items()))
+    else:
+        print(f'{NAME}: lost 0 messages (publisher sequence numbers contiguous)')
+    print(f'{NAME}: {"wrote" if status == 0 else "partial"} {node.path}: '
+          + ', '.join(f'{t} {n}' for t, n in counts.items()), file=sys.stderr)
     return status
+
+
+#: ``session_recorder`` through :func:`run_node`: the message-info executor, a write
+#: error ends the run, bad input is one line with exit 2, the loss decides the status.
+HOOKS = MainHooks(cli=cli_overrides, executor=MESSAGE_INFO_EXECUTOR,
+                  errors=(FileExistsError, BagWriteError, ValueError, OSError, AdapterError,
+                          InvalidTopicNameException),
+                  poll=lambda node: node.error is not None, finish=_finish)
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """``session_recorder OUT.mcap [--topics ...]`` or ``session_recorder --ros-args -p
+    output:=OUT.mcap ...``; SIGINT/SIGTERM finish the file.
+
+    ``args``: the whole command line, program name first (default ``sys.argv``).
+    """
+    return run_node(SessionRecorder, args, prog=NAME,
+                    description=_build_parser().description or '', hooks=HOOKS)
 
 
 if __name__ == '__main__':

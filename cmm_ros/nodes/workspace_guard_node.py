@@ -42,6 +42,7 @@ from . import diagnostics as diag
 from .messages import point_from_msg
 from .params import NodeParameters, ParamSpec
 from .qos import command_qos
+from .rclpy_adapter import PolledSubscription
 from .sequence import SequenceGaps, publisher_gids
 
 __all__ = ['WorkspaceGuardNode', 'main', 'node_specs']
@@ -50,22 +51,6 @@ NAME = 'workspace_guard_node'
 
 #: Period of the poll of ``target/request``, s (the added latency of a verdict, at most).
 POLL_PERIOD = 0.005
-
-
-def _polled_subscription(node: Node, msg_type: Any, topic: str, qos: Any) -> Any:
-    """A subscription the node's executor does not take from: its owner polls it.
-
-    rclpy's executors take a message without its message info unless the callback asks
-    for it, and the EventsExecutor (the executables' default) cannot pass it at all; the
-    guard needs every request's ``publication_sequence_number`` to count the dropped
-    ones, so it takes them itself (rclpy's own subscription handle, not registered
-    with the node: no executor sees it).
-    """
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    from rclpy.type_support import check_is_valid_msg_type
-    check_is_valid_msg_type(msg_type)
-    with node.handle:
-        return _rclpy.Subscription(node.handle, msg_type, topic, qos.get_c_qos_profile())
 
 
 def node_specs() -> list[ParamSpec]:
@@ -121,7 +106,8 @@ class WorkspaceGuardNode(Node):
                                             self._status)
         topic = self.resolve_topic_name('target/request')
         self.requests = SequenceGaps(publisher_gids(self, topic))
-        self._requests = _polled_subscription(self, PointStamped, topic, command_qos())
+        self._requests: PolledSubscription | None = PolledSubscription(
+            self, PointStamped, topic, command_qos())
         # steady clock: also polls under use_sim_time before any /clock
         self._poll = self.create_timer(POLL_PERIOD, self._poll_requests,
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -136,12 +122,11 @@ class WorkspaceGuardNode(Node):
 
     def _poll_requests(self) -> None:
         """Take every queued request with its message info (sequence number), judge it."""
-        handle = self._requests
-        if handle is None:
+        sub = self._requests
+        if sub is None:
             return
         for _ in range(100_000):
-            with handle:
-                taken = handle.take_message(PointStamped, False)
+            taken = sub.take()
             if taken is None:
                 return
             self.requests.update(taken[1])
@@ -152,7 +137,7 @@ class WorkspaceGuardNode(Node):
         self.get_logger().info(f'shutdown: {d.count} targets accepted, refused '
                                f'{dict(d.rejected) or "none"}')
         if self._requests is not None:
-            self._requests.destroy_when_not_in_use()
+            self._requests.destroy()
             self._requests = None
         super().destroy_node()
 
