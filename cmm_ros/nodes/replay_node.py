@@ -37,9 +37,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
 from ..bag.qos import replay_profile
@@ -47,9 +46,51 @@ from ..bag.reader import DEFAULT_LIMITS, BagReadError, Limits, bag_info, iter_me
 from ..bag.tf import TF_TYPE
 from ..bag.trust import UntrustedBag, check_topic
 from ..wire import COMMAND_TOPICS
-from . import prepare_process
+from . import MainHooks, run_node
+from .params import ParameterError, ParamSpec
+from .tool_params import ToolParameters, spec_overrides
 
-__all__ = ['BagReplay', 'COMMAND_TOPICS', 'is_command_topic', 'trusted_message_class', 'main']
+__all__ = ['BagReplay', 'COMMAND_TOPICS', 'is_command_topic', 'trusted_message_class', 'main',
+           'node_specs', 'cli_overrides']
+
+NAME = 'bag_replay'
+_MIB = float(2**20)
+
+
+def node_specs() -> list[ParamSpec]:
+    """The replay's parameters (all read-only; the command-line forms map onto them)."""
+    return [
+        ParamSpec('bag', '', 'the .mcap file to replay (required; positional argument of '
+                  'bag_replay)', read_only=True),
+        ParamSpec('topics', [], 'replay only these topics (empty: all but the command '
+                  'topics)', read_only=True),
+        ParamSpec('rate', 1.0, 'playback speed factor (2.0 = twice as fast)', '', 1e-6, 1e6,
+                  read_only=True),
+        ParamSpec('start_offset', 0.0, 'skip this much of the bag\'s beginning', 's', 0.0,
+                  1e9, read_only=True),
+        ParamSpec('loop', False, 'start over at the end', read_only=True),
+        ParamSpec('clock', False, 'publish the bag time on /clock (for use_sim_time)',
+                  read_only=True),
+        ParamSpec('clock_rate_hz', 100.0, 'rate of /clock between messages', 'Hz', 1e-3, 1e4,
+                  read_only=True),
+        ParamSpec('recover', False, 'play the valid part of a truncated or damaged bag (bad '
+                  'chunks skipped and listed)', read_only=True),
+        ParamSpec('include_commands', False, 'also replay target/request and target/accepted '
+                  '(moves a live machine: remap them unless that is what you want)',
+                  read_only=True),
+        ParamSpec('wait_for_subscribers', 0, 'hold playback until every replayed topic has '
+                  'this many matched subscriptions', '', 0, 1000, read_only=True),
+        ParamSpec('wait_timeout', 10.0, 'bound of that wait; then playback does not start '
+                  '(exit 2)', 's', 1e-3, 3600.0, read_only=True),
+        ParamSpec('max_gap', 2.0, 'log-time gaps longer than this (bag time) are shortened '
+                  'to it', 's', 1e-6, 3600.0, read_only=True),
+        ParamSpec('max_chunk_mib', DEFAULT_LIMITS.max_chunk_bytes / _MIB, 'largest '
+                  'uncompressed chunk read', 'MiB', 1e-3, 65536.0, read_only=True),
+        ParamSpec('max_message_mib', DEFAULT_LIMITS.max_message_bytes / _MIB, 'largest '
+                  'message published', 'MiB', 1e-3, 65536.0, read_only=True),
+        ParamSpec('progress', 1.0, 'bag_replay prints a progress line this often (0 = off)',
+                  's', 0.0, 3600.0, read_only=True),
+    ]
 
 
 
@@ -71,10 +112,14 @@ def trusted_message_class(info: Any) -> Any:
 class BagReplay(Node):
     """Replay an MCAP bag.
 
+    Every setting is a read-only ROS parameter (:func:`node_specs`); an argument given
+    here overrides the parameter (passed as a parameter override), an argument left None
+    keeps the parameter's value (its default, or ``--ros-args -p`` / a params file).
+
     Parameters
     ----------
-    path : path
-        The bag.
+    path : path, optional
+        The bag (parameter ``bag``, required).
     topics : sequence of str, optional
         Only these topics (default all).
     rate : float
@@ -102,8 +147,17 @@ class BagReplay(Node):
         Bound of that wait; when it passes, playback does not start (``error`` says why).
     max_gap : float, s
         Longest log-time gap played as recorded (bag seconds); longer ones are shortened.
-    limits : Limits
-        Chunk and message size caps (:class:`~cmm_ros.bag.reader.Limits`).
+    limits : Limits, optional
+        Chunk and message size caps (:class:`~cmm_ros.bag.reader.Limits`; parameters
+        ``max_chunk_mib``, ``max_message_mib``).
+
+    Raises
+    ------
+    ParameterError
+        An invalid parameter (no bag, a rate out of range...).
+    ValueError, BagReadError, OSError
+        A topic the bag does not have, a command topic asked without
+        ``include_commands``, an untrusted type (:class:`UntrustedBag`), a damaged bag.
 
     Attributes
     ----------
@@ -117,29 +171,50 @@ class BagReplay(Node):
         Log-time gaps shortened to ``max_gap``; ``longest_gap_s`` the longest, s.
     """
 
-    def __init__(self, path: str | Path, topics: Sequence[str] | None = None, *,
-                 rate: float = 1.0, start_offset: float = 0.0, loop: bool = False,
-                 clock: bool = False, clock_rate_hz: float = 100.0, autostart: bool = True,
-                 remap: dict[str, str] | None = None, node_name: str = 'bag_replay',
-                 recover: bool = False, include_commands: bool = False,
-                 wait_for_subscribers: int = 0, wait_timeout: float = 10.0,
-                 max_gap: float = 2.0, limits: Limits = DEFAULT_LIMITS, **kwargs: Any):
+    def __init__(self, path: str | Path | None = None, topics: Sequence[str] | None = None, *,
+                 rate: float | None = None, start_offset: float | None = None,
+                 loop: bool | None = None, clock: bool | None = None,
+                 clock_rate_hz: float | None = None, autostart: bool = True,
+                 remap: dict[str, str] | None = None, node_name: str = NAME,
+                 recover: bool | None = None, include_commands: bool | None = None,
+                 wait_for_subscribers: int | None = None, wait_timeout: float | None = None,
+                 max_gap: float | None = None, limits: Limits | None = None, **kwargs: Any):
+        if wait_for_subscribers is not None and not (
+                isinstance(wait_for_subscribers, int) and not isinstance(wait_for_subscribers,
+                                                                        bool)):
+            raise ParameterError(f'wait_for_subscribers must be an integer >= 0, '
+                                 f'got {wait_for_subscribers!r}')
+        explicit = spec_overrides(node_specs(), {
+            'bag': None if path is None else str(path),
+            'topics': None if topics is None else list(topics), 'rate': rate,
+            'start_offset': start_offset, 'loop': loop, 'clock': clock,
+            'clock_rate_hz': clock_rate_hz, 'recover': recover,
+            'include_commands': include_commands,
+            'wait_for_subscribers': wait_for_subscribers, 'wait_timeout': wait_timeout,
+            'max_gap': max_gap,
+            'max_chunk_mib': None if limits is None else limits.max_chunk_bytes / _MIB,
+            'max_message_mib': None if limits is None else limits.max_message_bytes / _MIB})
+        kwargs['parameter_overrides'] = [*(kwargs.get('parameter_overrides') or []),
+                                         *explicit]
         super().__init__(node_name, **kwargs)
-        if not (isinstance(wait_for_subscribers, int) and wait_for_subscribers >= 0):
-            raise ValueError(f'wait_for_subscribers must be an integer >= 0, '
-                             f'got {wait_for_subscribers!r}')
-        if not (wait_timeout > 0 and wait_timeout <= 3600):
-            raise ValueError(f'wait_timeout must be in (0, 3600] s, got {wait_timeout!r}')
-        if not (max_gap > 0 and max_gap <= 3600):
-            raise ValueError(f'max_gap must be in (0, 3600] s, got {max_gap!r}')
-        if not (rate > 0 and rate < 1e6):
-            raise ValueError(f'rate must be > 0, got {rate!r}')
-        if not start_offset >= 0:
-            raise ValueError(f'start_offset must be >= 0 s, got {start_offset!r}')
-        if not clock_rate_hz > 0:
-            raise ValueError(f'clock_rate_hz must be > 0, got {clock_rate_hz!r}')
-        self.path = Path(path)
-        self.recover = bool(recover)
+        self.params = ToolParameters(self, node_specs())
+        v = self.params.values
+        if not v['bag']:
+            raise ParameterError('bag: no bag given (bag_replay BAG.mcap, or -p bag:=BAG.mcap)')
+        # a Limits given here is taken as it is (bytes); the parameters are in MiB
+        limits = limits or Limits(int(v['max_chunk_mib'] * 2**20),
+                                  int(v['max_message_mib'] * 2**20))
+        topics = v['topics'] or None
+        rate, start_offset = float(v['rate']), float(v['start_offset'])
+        loop, clock, include_commands = bool(v['loop']), bool(v['clock']), \
+            bool(v['include_commands'])
+        clock_rate_hz, max_gap = float(v['clock_rate_hz']), float(v['max_gap'])
+        wait_for_subscribers = int(v['wait_for_subscribers'])
+        wait_timeout = float(v['wait_timeout'])
+        #: Seconds between progress lines of ``bag_replay`` (0: none).
+        self.progress = float(v['progress'])
+        self.path = Path(v['bag'])
+        self.recover = bool(v['recover'])
         self.error: str | None = None
         self.limits = limits
         self.skipped: list[str] = []
@@ -373,103 +448,108 @@ def _progress_line(node: BagReplay, span: float) -> str:
             f'{sum(node.published.values())} messages published{loops}')
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """``bag_replay BAG [--topics ...] [--rate R] [--start S] [--loop] [--clock] ...``."""
-    argv = list(sys.argv[1:] if args is None else args)
-    ros_args: list[str] = []
-    if '--ros-args' in argv:
-        i = argv.index('--ros-args')
-        argv, ros_args = argv[:i], argv[i:]
-    p = argparse.ArgumentParser(prog='bag_replay',
-                                description='Republish a session bag with its timing and QoS. '
-                                            'Command topics (target/request, target/accepted) '
-                                            'are not replayed unless --include-commands.')
-    p.add_argument('bag', type=Path)
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=NAME,
+        description='Republish a session bag with its timing and QoS. Command topics '
+                    '(target/request, target/accepted) are not replayed unless '
+                    '--include-commands. Every option is also a ROS parameter: bag_replay '
+                    'BAG --rate 2 = bag_replay --ros-args -p bag:=BAG -p rate:=2.0 '
+                    '(docs/nodes.md).',
+        epilog='Exit status: 0 played; 1 playback failed; 2 bad input (a damaged or '
+               'untrusted bag, no subscriber within --wait-timeout).')
+    p.add_argument('bag', type=Path, nargs='?', help='the .mcap file (parameter bag)')
     p.add_argument('--topics', nargs='+', help='only these topics')
-    p.add_argument('--rate', type=float, default=1.0, help='speed factor (default 1)')
-    p.add_argument('--start', type=float, default=0.0, metavar='S',
-                   help='skip the first S seconds')
-    p.add_argument('--loop', action='store_true')
-    p.add_argument('--clock', action='store_true', help='publish /clock (sim time)')
-    p.add_argument('--recover', action='store_true',
+    p.add_argument('--rate', type=float, help='speed factor (default 1)')
+    p.add_argument('--start', type=float, metavar='S',
+                   help='skip the first S seconds (parameter start_offset)')
+    p.add_argument('--loop', action='store_true', default=None)
+    p.add_argument('--clock', action='store_true', default=None,
+                   help='publish /clock (sim time)')
+    p.add_argument('--recover', action='store_true', default=None,
                    help='skip bad chunks, play the valid part of a truncated or damaged bag')
-    p.add_argument('--include-commands', action='store_true',
+    p.add_argument('--include-commands', action='store_true', default=None,
                    help='also replay target/request and target/accepted (moves a live '
                         'machine: remap them unless that is what you want)')
-    p.add_argument('--wait-for-subscribers', type=int, default=0, metavar='N',
+    p.add_argument('--wait-for-subscribers', type=int, metavar='N',
                    help='start only when every replayed topic has N matched subscribers')
-    p.add_argument('--wait-timeout', type=float, default=10.0, metavar='S',
+    p.add_argument('--wait-timeout', type=float, metavar='S',
                    help='give up waiting for subscribers after S seconds (default 10)')
-    p.add_argument('--max-gap', type=float, default=2.0, metavar='S',
+    p.add_argument('--max-gap', type=float, metavar='S',
                    help='shorten log-time gaps longer than S bag seconds to S (default 2)')
-    p.add_argument('--max-chunk-mib', type=float, default=None, metavar='MIB',
+    p.add_argument('--max-chunk-mib', type=float, metavar='MIB',
                    help=f'largest uncompressed chunk read (default '
                         f'{DEFAULT_LIMITS.max_chunk_bytes >> 20})')
-    p.add_argument('--max-message-mib', type=float, default=None, metavar='MIB',
+    p.add_argument('--max-message-mib', type=float, metavar='MIB',
                    help=f'largest message published (default '
                         f'{DEFAULT_LIMITS.max_message_bytes >> 20})')
-    p.add_argument('--progress', type=float, default=1.0, metavar='S',
+    p.add_argument('--progress', type=float, metavar='S',
                    help='print a progress line every S seconds (default 1; 0 = off)')
-    opts = p.parse_args(argv)
-    if not opts.progress >= 0:
-        print(f'bag_replay: error: --progress must be >= 0 s, got {opts.progress!r}',
-              file=sys.stderr)
-        return 2
-    status = prepare_process('bag_replay', ros_args)
-    if status is not None:
-        return status
-    try:
-        limits = Limits.from_mib(opts.max_chunk_mib, opts.max_message_mib)
-    except ValueError as exc:
-        print(f'bag_replay: error: {exc}', file=sys.stderr)
-        return 2
-    try:
-        rclpy.init(args=['bag_replay', *ros_args])
-    except Exception as exc:  # RCLError: bad --ros-args
-        print(f'bag_replay: invalid ROS arguments: {exc}', file=sys.stderr)
-        return 2
-    node = None
-    status = 0
-    try:
-        node = BagReplay(opts.bag, opts.topics, rate=opts.rate, start_offset=opts.start,
-                         loop=opts.loop, clock=opts.clock, recover=opts.recover,
-                         include_commands=opts.include_commands,
-                         wait_for_subscribers=opts.wait_for_subscribers,
-                         wait_timeout=opts.wait_timeout, max_gap=opts.max_gap, limits=limits,
-                         autostart=False)
-        node.log_errors = False
+    return p
+
+
+def cli_overrides(argv: Sequence[str]) -> list[Parameter]:
+    """The command-line forms (``BAG --rate 2 --loop ...``) as parameter overrides; the
+    ones not given are left to ``--ros-args`` and the defaults."""
+    o = _build_parser().parse_args(list(argv))
+    return spec_overrides(node_specs(), {
+        'bag': None if o.bag is None else str(o.bag), 'topics': o.topics, 'rate': o.rate,
+        'start_offset': o.start, 'loop': o.loop, 'clock': o.clock, 'recover': o.recover,
+        'include_commands': o.include_commands, 'wait_for_subscribers': o.wait_for_subscribers,
+        'wait_timeout': o.wait_timeout, 'max_gap': o.max_gap, 'max_chunk_mib': o.max_chunk_mib,
+        'max_message_mib': o.max_message_mib, 'progress': o.progress})
+
+
+class _Console:
+    """``bag_replay``'s lines on stderr: the start, progress every ``node.progress`` s,
+    and the per-topic report or the error at the end."""
+
+    def __init__(self) -> None:
+        self.span = 0.0
+        self.next_report = 0.0
+
+    def started(self, node: BagReplay) -> None:
+        node.log_errors = False     # the error is printed once, by finish()
         node.play()
         if node.skipped_commands:
-            print('bag_replay: not replaying command topics '
-                  f'{", ".join(node.skipped_commands)} (--include-commands to replay them)',
-                  file=sys.stderr)
-        span = max(node.info.end_ns - node.start_ns, 0) * 1e-9
+            print(f'{NAME}: not replaying command topics {", ".join(node.skipped_commands)} '
+                  '(--include-commands to replay them)', file=sys.stderr)
+        self.span = max(node.info.end_ns - node.start_ns, 0) * 1e-9
         total = sum(node.info.topics[t].count for t in node.topics)
-        print(f'bag_replay: playing {opts.bag} ({span:.1f} s of bag time, {total} messages on '
-              f'{len(node.topics)} topics) at x{opts.rate:g}', file=sys.stderr, flush=True)
-        next_report = time.monotonic() + opts.progress
-        while rclpy.ok() and not node.finished.is_set():
-            rclpy.spin_once(node, timeout_sec=0.1)
-            if opts.progress and time.monotonic() >= next_report:
-                next_report += opts.progress
-                print(_progress_line(node, span), file=sys.stderr, flush=True)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError, BagReadError) as exc:  # UntrustedBag is a ValueError
-        print(f'bag_replay: error: {exc}', file=sys.stderr)
-        status = 2
-    finally:
-        if node is not None:
-            node.stop()
-            if status == 0 and node.error is None:
-                for line in node.report():
-                    print(f'bag_replay: {line}', file=sys.stderr)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    if status == 0 and node is not None and node.error is not None:
-        print(f'bag_replay: error: {node.error}', file=sys.stderr)
-        return 2 if node.bad_input else 1
-    return status
+        print(f'{NAME}: playing {node.path} ({self.span:.1f} s of bag time, {total} messages '
+              f'on {len(node.topics)} topics) at x{node.rate:g}', file=sys.stderr, flush=True)
+        self.next_report = time.monotonic() + node.progress
+
+    def poll(self, node: BagReplay) -> bool:
+        if node.progress and time.monotonic() >= self.next_report:
+            self.next_report += node.progress
+            print(_progress_line(node, self.span), file=sys.stderr, flush=True)
+        return node.finished.is_set()
+
+    def finish(self, node: BagReplay) -> int:
+        node.stop()
+        if node.error is not None:
+            print(f'{NAME}: error: {node.error}', file=sys.stderr)
+            return 2 if node.bad_input else 1
+        for line in node.report():
+            print(f'{NAME}: {line}', file=sys.stderr)
+        return 0
+
+
+def main(args: Sequence[str] | None = None) -> int:
+    """``bag_replay BAG [--topics ...] [--rate R] [--start S] [--loop] [--clock] ...`` or
+    ``bag_replay --ros-args -p bag:=BAG ...``; prints the per-topic report at the end.
+
+    ``args``: the whole command line, program name first (default ``sys.argv``).
+    """
+    console = _Console()
+    # the SingleThreadedExecutor, as before: the node only serves its parameter services
+    # (playback has its own thread)
+    hooks = MainHooks(cli=cli_overrides, executor='single',
+                      errors=(ValueError, OSError, BagReadError),
+                      started=console.started, poll=console.poll, finish=console.finish)
+    return run_node(lambda **kw: BagReplay(autostart=False, **kw), args, prog=NAME,
+                    description=_build_parser().description or '', hooks=hooks)
 
 
 if __name__ == '__main__':
