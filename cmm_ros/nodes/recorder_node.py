@@ -298,7 +298,7 @@ class SessionRecorder(Node):
         the recorder fell behind and the publishers' KEEP_LAST history overwrote
         unacknowledged samples (15 % lost in one 30 s run, docs/recording.md). Taking
         queued messages directly (:class:`.rclpy_adapter.QueuedTaker`, the same
-        ``take_message`` call the executor makes) keeps up; it raises
+        call the executor makes) keeps up; it raises
         :class:`.rclpy_adapter.AdapterError` if the rclpy internals differ.
         """
         taker = self._takers.get(topic)
