@@ -259,3 +259,14 @@ def test_sigint_before_rclpy_init_is_one_line(tmp_path) -> None:
     assert res.returncode == 128 + signal.SIGINT, res.stderr
     assert lines == ['session_recorder: interrupted (SIGINT) before the node started'], lines
     assert not path.exists()
+
+
+@pytest.mark.parametrize('name, specs', [('session_recorder', recorder_node.node_specs),
+                                         ('bag_replay', replay_node.node_specs)])
+def test_docs_parameter_table_lists_every_parameter(name, specs) -> None:
+    """docs/nodes.md, ``### NAME``: one row per parameter, no other."""
+    import re
+    text = (REPO / 'docs' / 'nodes.md').read_text()
+    section = text.split(f'\n### {name}\n', 1)[1].split('\n#', 1)[0]
+    rows = re.findall(r'^\| `([^`]+)` \|', section, flags=re.M)
+    assert rows == [s.name for s in specs()]
