@@ -270,3 +270,25 @@ def test_docs_parameter_table_lists_every_parameter(name, specs) -> None:
     section = text.split(f'\n### {name}\n', 1)[1].split('\n#', 1)[0]
     rows = re.findall(r'^\| `([^`]+)` \|', section, flags=re.M)
     assert rows == [s.name for s in specs()]
+
+
+@pytest.mark.multiprocess
+def test_sigint_of_the_executable_as_its_file_appears(tmp_path) -> None:
+    """The real ``session_recorder``, SIGINT as soon as its output file exists (while it
+    is still being built, before any publisher exists): whatever the moment, the file is
+    finished, exit 0, no traceback."""
+    path = tmp_path / 'early_exe.mcap'
+    proc = subprocess.Popen([exe('session_recorder'), str(path), '--topics', 'joint_states'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ros_env())
+    try:
+        wait_for(path.exists, 30.0, what='the output file')
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0 and 'Traceback' not in err, err
+    assert 'session_recorder: lost 0 messages' in out and f'wrote {path}' in err, (out, err)
+    assert bag_info(path).complete
