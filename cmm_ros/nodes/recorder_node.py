@@ -34,6 +34,12 @@ exclusively (``O_CREAT | O_EXCL``, which does not follow symlinks); anything els
 
 Topic types: the stack's topics have known types; other topics may be given as
 ``name:pkg/msg/Type``, or are subscribed once the graph shows their type.
+
+Parameters: every setting is a read-only ROS parameter (:func:`node_specs`,
+docs/nodes.md); ``session_recorder`` runs through the shared
+:func:`cmm_ros.nodes.run_node`, its positional and flag forms mapped onto the parameters
+(:func:`cli_overrides`: ``session_recorder out.mcap --topics a b`` =
+``session_recorder --ros-args -p output:=out.mcap -p topics:=[a,b]``).
 """
 
 from __future__ import annotations

@@ -24,6 +24,11 @@ Safe by default:
   counts messages published with and without a matched subscriber.
 - **Bounded gaps.** A log-time gap longer than ``max_gap`` (bag seconds) is shortened
   to ``max_gap``; the number of gaps and the longest are reported.
+
+Every setting is a read-only ROS parameter (:func:`node_specs`, docs/nodes.md); the
+``bag_replay`` executable runs through the shared :func:`cmm_ros.nodes.run_node`, its
+flags mapped onto the parameters (:func:`cli_overrides`: ``bag_replay BAG --rate 2`` =
+``bag_replay --ros-args -p bag:=BAG -p rate:=2.0``).
 """
 
 from __future__ import annotations
@@ -121,7 +126,7 @@ class BagReplay(Node):
     path : path, optional
         The bag (parameter ``bag``, required).
     topics : sequence of str, optional
-        Only these topics (default all).
+        Only these topics (parameter ``topics``; None or empty: all).
     rate : float
         Playback speed factor (> 0; 2.0 = twice as fast).
     start_offset : float, s
