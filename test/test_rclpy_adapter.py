@@ -176,7 +176,8 @@ def test_no_module_but_the_adapter_reaches_into_rclpy_internals() -> None:
 
     import cmm_ros
     root = Path(cmm_ros.__file__).parent
-    pattern = re.compile(r'handle\.|_rclpy_pybind11|take_message|_parameter_overrides')
+    pattern = re.compile(r'handle\.|_rclpy_pybind11|take_message|_parameter_overrides|'
+                         r'implementation_singleton')
     allowed = {root / 'nodes' / 'rclpy_adapter.py',
                root / 'nodes' / 'params.py'}   # NodeParameters: its own overrides (helper A)
     files = sorted(root.rglob('*.py'))

@@ -133,47 +133,51 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None, *,
         _restore_handlers(previous)
 
 
+def _command_line(argv: list[str], prog: str, description: str,
+                  hooks: MainHooks) -> tuple[dict[str, Any], str]:
+    """The factory's keyword arguments and the executor kind, from the non-ROS arguments."""
+    from rclpy.utilities import remove_ros_args
+
+    from .executors import EXECUTORS
+
+    plain = remove_ros_args(argv)[1:]
+    if hooks.cli is not None:
+        return {'parameter_overrides': hooks.cli(plain)}, hooks.executor or EXECUTORS[0]
+    parser = argparse.ArgumentParser(
+        prog=prog, description=description,
+        epilog='ROS arguments: --ros-args --params-file config/cmm.yaml [-p name:=value] '
+               '[-r __ns:=/ns]; parameters are documented in docs/nodes.md.')
+    if hooks.executor is not None:
+        parser.parse_args(plain)
+        return {}, hooks.executor
+    parser.add_argument('--executor', choices=EXECUTORS, default=EXECUTORS[0],
+                        help='rclpy executor (default: events, the cheapest per callback; '
+                             'see docs/performance.md)')
+    return {}, str(parser.parse_args(plain).executor)
+
+
 def _run(factory: Callable[..., Any], argv: list[str], prog: str, description: str,
          hooks: MainHooks, stop: threading.Event, caught: list[int]) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
-    from rclpy.utilities import remove_ros_args
 
-    from .executors import EXECUTORS, make_executor
+    from .executors import make_executor
     from .params import ParameterError
     from .rclpy_adapter import rcl_error
 
     RCLError = rcl_error()
-    plain = remove_ros_args(argv)[1:]
-    kwargs: dict[str, Any] = {}
-    kind = hooks.executor
     try:
-        if hooks.cli is not None:
-            kwargs['parameter_overrides'] = hooks.cli(plain)
-        else:
-            parser = argparse.ArgumentParser(
-                prog=prog, description=description,
-                epilog='ROS arguments: --ros-args --params-file config/cmm.yaml '
-                       '[-p name:=value] [-r __ns:=/ns]; parameters are documented in '
-                       'docs/nodes.md.')
-            if kind is None:
-                parser.add_argument('--executor', choices=EXECUTORS, default=EXECUTORS[0],
-                                    help='rclpy executor (default: events, the cheapest per '
-                                         'callback; see docs/performance.md)')
-            opts = parser.parse_args(plain)
-            kind = kind or opts.executor
-    except ParameterError as exc:
-        print(f'{prog}: invalid parameter {one_line(exc)}', file=sys.stderr)
-        return 2
-    kind = kind or EXECUTORS[0]
-    if stop.is_set():
-        return _interrupted(prog, caught)
-    try:
+        kwargs, kind = _command_line(argv, prog, description, hooks)
+        if stop.is_set():
+            return _interrupted(prog, caught)
         status = prepare_process(prog, argv)
         if status is not None:
             return status
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except ParameterError as exc:
+        print(f'{prog}: invalid parameter {one_line(exc)}', file=sys.stderr)
+        return 2
     except RCLError as exc:  # unreadable or malformed --params-file, bad --ros-args
         print(f'{prog}: invalid ROS arguments or params file: {one_line(exc)}',
               file=sys.stderr)
