@@ -165,8 +165,8 @@ def test_executable_logs_error_and_exits_2(tmp_path, key, value) -> None:
     assert res.returncode == 2, res.stderr
     assert 'Traceback' not in res.stderr, res.stderr
     lines = res.stderr.strip().splitlines()
-    assert any('[ERROR]' in ln and key in ln for ln in lines), res.stderr
-    assert lines[-1].startswith(f'kinematics_node: invalid parameter {key}: unknown parameter')
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith(f'kinematics_node: invalid parameter {key}: unknown parameter')
 
 
 def test_config_dict_round_trip_uses_the_shared_names() -> None:
@@ -189,6 +189,6 @@ def test_config_dict_round_trip_uses_the_shared_names() -> None:
 def test_missing_rclpy_overrides_attribute_is_loud() -> None:
     from types import SimpleNamespace
 
-    from cmm_ros.nodes.params import _overrides
-    with pytest.raises(RuntimeError, match='_parameter_overrides'):
-        _overrides(SimpleNamespace())   # type: ignore[arg-type]
+    from cmm_ros.nodes.rclpy_adapter import AdapterError, parameter_overrides
+    with pytest.raises(AdapterError, match='_parameter_overrides'):
+        parameter_overrides(SimpleNamespace())

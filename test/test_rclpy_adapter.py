@@ -178,8 +178,7 @@ def test_no_module_but_the_adapter_reaches_into_rclpy_internals() -> None:
     root = Path(cmm_ros.__file__).parent
     pattern = re.compile(r'handle\.|_rclpy_pybind11|take_message|_parameter_overrides|'
                          r'implementation_singleton')
-    allowed = {root / 'nodes' / 'rclpy_adapter.py',
-               root / 'nodes' / 'params.py'}   # NodeParameters: its own overrides (helper A)
+    allowed = {root / 'nodes' / 'rclpy_adapter.py'}
     files = sorted(root.rglob('*.py'))
     assert root / 'nodes' / 'workspace_guard_node.py' in files and len(files) > 30
     hits = [f'{p.relative_to(root)}:{i}' for p in files if p not in allowed

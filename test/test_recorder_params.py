@@ -162,7 +162,9 @@ def test_replay_cli_forms_equal_ros_parameters() -> None:
      'bag_replay: invalid parameter rate'),
     (['--ros-args', '-p', f'bag:={SAMPLE}', '-p', 'topics:=[nope]'],
      'bag_replay: error: ' + str(SAMPLE) + ' has no topic'),
-], ids=['no_bag', 'negative_progress', 'zero_rate', 'unknown_topic'])
+    (['--ros-args', '-p', f'bag:={SAMPLE}', '-p', 'rte:=2.0'],
+     'bag_replay: invalid parameter rte: unknown parameter'),
+], ids=['no_bag', 'negative_progress', 'zero_rate', 'unknown_topic', 'typo'])
 def test_replay_bad_parameters_one_line_exit_2(argv, needle) -> None:
     res = subprocess.run([exe('bag_replay'), *argv], capture_output=True, text=True,
                          timeout=60, env=ros_env())
@@ -259,17 +261,6 @@ def test_sigint_before_rclpy_init_is_one_line(tmp_path) -> None:
     assert res.returncode == 128 + signal.SIGINT, res.stderr
     assert lines == ['session_recorder: interrupted (SIGINT) before the node started'], lines
     assert not path.exists()
-
-
-@pytest.mark.parametrize('name, specs', [('session_recorder', recorder_node.node_specs),
-                                         ('bag_replay', replay_node.node_specs)])
-def test_docs_parameter_table_lists_every_parameter(name, specs) -> None:
-    """docs/nodes.md, ``### NAME``: one row per parameter, no other."""
-    import re
-    text = (REPO / 'docs' / 'nodes.md').read_text()
-    section = text.split(f'\n### {name}\n', 1)[1].split('\n#', 1)[0]
-    rows = re.findall(r'^\| `([^`]+)` \|', section, flags=re.M)
-    assert rows == [s.name for s in specs()]
 
 
 @pytest.mark.multiprocess

@@ -88,6 +88,32 @@ NODE_PARAMETERS: dict[str, tuple[str, ...]] = {
         'envelope_centre',
         'envelope_size',
     ),
+    'session_recorder': (
+        'output',
+        'topics',
+        'overwrite',
+        'config',
+        'flush_period',
+        'qos.depth',
+        'compression',
+    ),
+    'bag_replay': (
+        'bag',
+        'topics',
+        'rate',
+        'start_offset',
+        'loop',
+        'clock',
+        'clock_rate_hz',
+        'recover',
+        'include_commands',
+        'wait_for_subscribers',
+        'wait_timeout',
+        'max_gap',
+        'max_chunk_mib',
+        'max_message_mib',
+        'progress',
+    ),
 }
 
 #: Declared by rclpy itself on every node.

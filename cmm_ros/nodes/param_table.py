@@ -40,13 +40,10 @@ NODES: dict[str, str] = {
     'kinematics_node': 'cmm_ros.nodes.kinematics_node',
     'workspace_guard_node': 'cmm_ros.nodes.workspace_guard_node',
     'viz_node': 'cmm_ros.nodes.viz_node',
+    'session_recorder': 'cmm_ros.nodes.recorder_node',
+    'bag_replay': 'cmm_ros.nodes.replay_node',
 }
-#: Nodes that join the table as soon as their module defines ``node_specs()`` (then
-#: docs/nodes.md needs their ``<!-- params:NAME -->`` markers and ``--write``).
-for _name, _module in (('session_recorder', 'cmm_ros.nodes.recorder_node'),
-                       ('bag_replay', 'cmm_ros.nodes.replay_node')):
-    if hasattr(importlib.import_module(_module), 'node_specs'):
-        NODES[_name] = _module
+
 
 #: Parameters rclpy declares on every node itself.
 ROS_PARAMETERS: tuple[str, ...] = ('use_sim_time', 'start_type_description_service')
@@ -101,8 +98,9 @@ def _type(spec: ParamSpec) -> str:
     if d is None:
         return 'double[]'
     if isinstance(d, list):
-        kind = 'string' if d and isinstance(d[0], str) else (
-            'int' if d and isinstance(d[0], int) else 'double')
+        if not d or isinstance(d[0], str):  # a string array: any length
+            return 'string[]'
+        kind = 'int' if isinstance(d[0], int) else 'double'
         return f'{kind}[{len(d)}]'
     return {bool: 'bool', int: 'int', float: 'double', str: 'string'}[type(d)]
 
@@ -113,9 +111,9 @@ def _value(v: Any) -> str:
     if isinstance(v, bool):
         return 'true' if v else 'false'
     if isinstance(v, str):
-        return f'`{v}`'
+        return f'`{v}`' if v else '""'
     if isinstance(v, list):
-        return '[' + ', '.join(_num(x) for x in v) + ']'
+        return '[' + ', '.join(f'`{x}`' if isinstance(x, str) else _num(x) for x in v) + ']'
     return _num(v)
 
 

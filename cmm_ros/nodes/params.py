@@ -51,6 +51,7 @@ from rclpy.parameter import Parameter
 from ..core.config import CmmConfig, config_from_parameters
 from ..core.geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
 from ..core.parameter_names import is_declared
+from .rclpy_adapter import parameter_overrides
 
 __all__ = ['ParamSpec', 'ParameterError', 'NodeParameters', 'shared_specs', 'geometry_specs']
 
@@ -235,7 +236,7 @@ class NodeParameters:
         all_specs = [ALLOW_LIVE_SPEC, *shared_specs(base), *specs]
         for spec in all_specs:
             self.specs[spec.name] = spec
-        overrides = _overrides(node)
+        overrides = parameter_overrides(node)
         for name, param in list(overrides.items()):
             known = self.specs.get(name)
             if known is not None:
@@ -254,15 +255,7 @@ class NodeParameters:
         node.add_post_set_parameters_callback(self._post_set)
 
     def _refuse_unknown(self, overrides: Mapping[str, Parameter]) -> None:
-        """ParameterError (and an ERROR log line) for an override nobody declares."""
-        unknown = sorted(n for n in overrides
-                         if not self._node.has_parameter(n) and not is_declared(n))
-        if unknown:
-            more = f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1 else ''
-            msg = (f'{unknown[0]}: unknown parameter, no node of cmm_ros declares it{more}; '
-                   'a typo? (declared names: docs/nodes.md)')
-            self._node.get_logger().error(f'invalid parameter {msg}')
-            raise ParameterError(msg)
+        refuse_unknown(self._node, overrides)
 
     def _declare(self, spec: ParamSpec) -> None:
         # default None: a statically typed double array that may stay unset
@@ -352,20 +345,6 @@ class NodeParameters:
         return out
 
 
-def _overrides(node: Node) -> dict[str, Parameter]:
-    """The node's parameter overrides (params files, ``-p``, ``parameter_overrides``).
-
-    rclpy has no public accessor: ``Node._parameter_overrides`` is where it keeps them
-    until they are declared (Jazzy, rclpy/node.py); test_param_table.py fails if that
-    changes, instead of typos going unnoticed again.
-    """
-    overrides = getattr(node, '_parameter_overrides', None)
-    if not isinstance(overrides, dict):
-        raise RuntimeError('rclpy.node.Node._parameter_overrides is gone: cmm_ros cannot '
-                           'check parameter overrides (see cmm_ros/nodes/params.py)')
-    return overrides
-
-
 def _as_double(spec: ParamSpec, param: Parameter) -> Parameter:
     """``param`` as DOUBLE (or DOUBLE_ARRAY) when ``spec`` is a double and it is an integer."""
     d = spec.default
@@ -382,3 +361,18 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (str, bool, int, float)) or value is None:
         return value
     return [v for v in value]
+
+
+def refuse_unknown(node: Node, overrides: Mapping[str, Parameter]) -> None:
+    """ParameterError for an override that neither ``node`` nor
+    any other node of cmm_ros declares (a typo: rclpy drops it without a word).
+
+    Call after the node declared its parameters; ``overrides`` from
+    :func:`.rclpy_adapter.parameter_overrides`.
+    """
+    unknown = sorted(n for n in overrides if not node.has_parameter(n) and not is_declared(n))
+    if unknown:
+        more = f' (and {len(unknown) - 1} more: {unknown[1:]})' if len(unknown) > 1 else ''
+        msg = (f'{unknown[0]}: unknown parameter, no node of cmm_ros declares it{more}; '
+               'a typo? (declared names: docs/nodes.md)')
+        raise ParameterError(msg)  # run_node prints it: one line, exit 2

@@ -28,7 +28,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from .params import ParameterError, ParamSpec
+from .params import ParameterError, ParamSpec, refuse_unknown
 from .rclpy_adapter import parameter_overrides
 
 __all__ = ['ToolParameters', 'spec_overrides']
@@ -126,6 +126,7 @@ class ToolParameters:
                 value = [str(v) for v in value] if value is not None else []
             spec.check(value)
             self.values[spec.name] = value
+        refuse_unknown(node, overrides)  # a typo ('-p ovewrite:=true') is refused, not dropped
 
     def __getitem__(self, name: str) -> Any:
         return self.values[name]
