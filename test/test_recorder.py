@@ -187,6 +187,13 @@ class _Publisher:
                     p.publish(msg)
                 self.sent[t] += 1
 
+    def wait_acked(self, timeout: float) -> None:
+        """Bounded wait until every matched reader (the recorder) acknowledged all sent:
+        they are in its queue, whether or not it has taken them yet."""
+        from rclpy.duration import Duration
+        for t, p in self.pubs.items():
+            assert p.wait_for_all_acked(Duration(seconds=timeout)), f'{t}: not all acked'
+
     def close(self) -> None:
         self.ex.shutdown()
         self.node.destroy_node()
@@ -297,7 +304,9 @@ def test_signal_finishes_file_with_summary(ros_context, tmp_path, sig):
     try:
         pub.wait_matched(20.0)
         pub.run(0.5)
-        wait_file_quiet(path, 1.0, 10.0)
+        # the signal comes as soon as the recorder holds all 500 (acknowledged), taken or
+        # not: what its queue holds at the stop must be recorded too
+        pub.wait_acked(20.0)
         proc.send_signal(sig)
         out, _ = proc.communicate(timeout=20)
     finally:
@@ -309,3 +318,26 @@ def test_signal_finishes_file_with_summary(ros_context, tmp_path, sig):
     info = bag_info(path)  # complete: footer, summary, rosbag2 record
     assert info.complete and info.rosbag2_metadata['message_count'] == 500 + 1  # /tf_static
     assert info.topics['/joint_states'].count == pub.sent['joint_states'] == 500
+
+
+def test_close_records_what_the_queue_holds(ros_context, tmp_path):
+    """Messages the recorder's reader holds at the stop (acknowledged, not yet taken: the
+    executor never ran here) are recorded by close(), not dropped with the subscription:
+    they follow the last taken one, so no sequence gap would ever count them."""
+    from rclpy.duration import Duration
+    path = tmp_path / 'queued.mcap'
+    rec = SessionRecorder(path, ['joint_states'], context=ros_context)
+    node = Node('queue_publisher', context=ros_context)
+    try:
+        pub = node.create_publisher(JointState, 'joint_states', DATA_QOS)
+        wait_for(lambda: pub.get_subscription_count() >= 1, 20.0, None, 'recorder matched')
+        base = time.time_ns()
+        for i in range(300):
+            pub.publish(_joint_state(i, base))
+        assert pub.wait_for_all_acked(Duration(seconds=20))
+        counts = rec.close()
+    finally:
+        rec.destroy_node()
+        node.destroy_node()
+    assert counts['/joint_states'] == 300
+    assert bag_info(path).topics['/joint_states'].count == 300

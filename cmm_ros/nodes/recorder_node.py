@@ -368,6 +368,11 @@ class SessionRecorder(Node):
     def close(self) -> dict[str, int]:
         """Finish the file (index, summary, rosbag2 and loss records); returns the counts."""
         if not self._closed:
+            # what the readers already hold is recorded, not dropped with the subscriptions
+            # (a stop right after a burst left up to a queue of messages unrecorded and
+            # uncounted: they follow the last taken one, so no sequence gap shows them)
+            for topic in list(self._subs):
+                self._drain(topic, limit=10 * self._depth + 100)
             self._closed = True
             for sub in self._subs.values():
                 self.destroy_subscription(sub)
