@@ -342,6 +342,63 @@ def _deviation_intervals(dev: FloatArray, y0: FloatArray, pv: float
     return sym, sho
 
 
+def _sample_until_stable(model: InputModel, config: CmmConfig, y0: FloatArray,
+                         rng: np.random.Generator, *, m: int, rows: list[int], pv: float, nd: int,
+                         h_max: int, chunk_batches: int, tolerance_scale: float
+                         ) -> tuple[FloatArray, int, bool, dict[str, FloatArray]]:
+    """The batch loop of :func:`adaptive_monte_carlo`: draw until the stop rule holds.
+
+    Returns
+    -------
+    dev : (h * m, 3) float32 array, m
+        Deviations of the simulated points from ``y0``.
+    h : int
+        Batches used.
+    converged : bool
+    stability : dict
+        The rule's 2 s per watched statistic at the stop.
+    """
+    chunks: list[FloatArray] = []
+    stats_rows: list[FloatArray] = []
+    h = 0
+    converged = False
+    stability: dict[str, FloatArray] = {}
+    delta = np.full(3, np.nan)
+    while h < h_max and not converged:
+        nb = min(chunk_batches, h_max - h)
+        params = model.sample(nb * m, rng)
+        out, valid = propagate(params, config.geometry.leg_offset)
+        if not valid.all():
+            bad = int((~valid).sum())
+            raise GumError(
+                f'{bad} of {nb * m} Monte Carlo trials at {y0.tolist()} m have no real forward '
+                'solution: the measurement model is undefined over the input distribution '
+                '(tolerances too large for this point)')
+        out = out.reshape(nb, m, 3)
+        # store deviations from y0 in float32 (12 bytes per trial; relative error 6e-8)
+        chunks.append((out - y0).astype(np.float32))
+        stats_rows.append(_batch_statistics(out, pv))
+        allstats = np.concatenate(stats_rows, axis=0)  # (H, 6, 3)
+        converged, h, stability, delta = _stop_rule(allstats, h, nb, m, nd, rows,
+                                                    tolerance_scale, delta)
+    dev = np.concatenate(chunks, axis=0)[:h].reshape(h * m, 3)
+    del chunks
+    return dev, h, converged, stability
+
+
+def _convergence_message(converged: bool, h: int, m: int, nd: int, tolerance_scale: float,
+                         max_trials: int, stability: dict[str, FloatArray],
+                         delta: FloatArray) -> str:
+    """The human-readable outcome of the stop rule."""
+    if converged:
+        return (f'converged after {h} batches of {m} = {h * m} trials '
+                f'(ndig = {nd}, tolerance {tolerance_scale:g} delta)')
+    worst = max(stability, key=lambda k: float(np.max(stability[k] / delta)))
+    return (f'NOT converged: hard cap of {max_trials} trials reached ({h} batches of '
+            f'{m}); 2 s of {worst} is still {np.max(stability[worst] / delta):.2f} '
+            f'delta (needs <= {tolerance_scale:g}); raise --max-trials or lower --ndig')
+
+
 def adaptive_monte_carlo(point: Any, config: CmmConfig, *, p: float = 0.95, ndig: int = 2,
                          distribution: InputDistribution | None = None,
                          correlation: Any | None = None,
@@ -396,47 +453,18 @@ def adaptive_monte_carlo(point: Any, config: CmmConfig, *, p: float = 0.95, ndig
     y0, nominal = _nominal_inputs(point, config)
     model = inputs if inputs is not None else input_model(
         config, nominal, distribution=distribution, correlation=correlation)
-    rng = as_generator(seed)
-    h_max = int(max_trials) // m
-    chunks: list[FloatArray] = []
-    stats_rows: list[FloatArray] = []
-    h = 0
-    converged = False
-    stability: dict[str, FloatArray] = {}
-    delta = np.full(3, np.nan)
-    while h < h_max and not converged:
-        nb = min(chunk_batches, h_max - h)
-        params = model.sample(nb * m, rng)
-        out, valid = propagate(params, config.geometry.leg_offset)
-        if not valid.all():
-            bad = int((~valid).sum())
-            raise GumError(
-                f'{bad} of {nb * m} Monte Carlo trials at {y0.tolist()} m have no real forward '
-                'solution: the measurement model is undefined over the input distribution '
-                '(tolerances too large for this point)')
-        out = out.reshape(nb, m, 3)
-        # store deviations from y0 in float32 (12 bytes per trial; relative error 6e-8)
-        chunks.append((out - y0).astype(np.float32))
-        stats_rows.append(_batch_statistics(out, pv))
-        allstats = np.concatenate(stats_rows, axis=0)  # (H, 6, 3)
-        converged, h, stability, delta = _stop_rule(allstats, h, nb, m, nd, rows,
-                                                    tolerance_scale, delta)
-    dev = np.concatenate(chunks, axis=0)[:h].reshape(h * m, 3)
-    del chunks
+    dev, h, converged, stability = _sample_until_stable(
+        model, config, y0, as_generator(seed), m=m, rows=rows, pv=pv, nd=nd,
+        h_max=int(max_trials) // m, chunk_batches=chunk_batches,
+        tolerance_scale=tolerance_scale)
     dmean = dev.mean(axis=0, dtype=np.float64)
     covm = np.cov(dev, rowvar=False, dtype=np.float64)
     mean = y0 + dmean
     u = np.sqrt(np.diag(covm))
     delta = numerical_tolerance(u, nd)
     sym, sho = _deviation_intervals(dev, y0, pv)
-    if converged:
-        message = (f'converged after {h} batches of {m} = {h * m} trials '
-                   f'(ndig = {nd}, tolerance {tolerance_scale:g} delta)')
-    else:
-        worst = max(stability, key=lambda k: float(np.max(stability[k] / delta)))
-        message = (f'NOT converged: hard cap of {max_trials} trials reached ({h} batches of '
-                   f'{m}); 2 s of {worst} is still {np.max(stability[worst] / delta):.2f} '
-                   f'delta (needs <= {tolerance_scale:g}); raise --max-trials or lower --ndig')
+    message = _convergence_message(converged, h, m, nd, tolerance_scale, max_trials,
+                                   stability, delta)
     return AdaptiveResult(
         point=y0, mean=mean, u=u, covariance=covm, symmetric=sym, shortest=sho, p=pv, ndig=nd,
         delta=delta, target=tolerance_scale * delta, stability=stability, trials=h * m,
