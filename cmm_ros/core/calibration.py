@@ -610,14 +610,7 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
     -------
     CalibrationResult
     """
-    if data.readings.shape[0] * 3 < 6 + 6 * data.n_poses:
-        raise CalibrationError(
-            f'{data.readings.shape[0]} targets give {3 * data.readings.shape[0]} equations '
-            f'for {6 + 6 * data.n_poses} unknowns')
-    if int(data.sphere_index.max()) >= artifact.n_spheres:
-        raise CalibrationError(
-            f'sphere index {int(data.sphere_index.max())} out of range for artifact '
-            f'{artifact.name!r} with {artifact.n_spheres} spheres')
+    _check_sizes(data, artifact)
     init = initial_poses(data, artifact, nominal)
     r0 = init[:, :9].reshape(-1, 3, 3)
     prob = _Problem(data, artifact, r0)
@@ -653,55 +646,11 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
                         ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=200)
     m, poses = unpack(sol.x)
     res = prob.residuals(m, poses)
-
-    # identifiability: columns in comparable units (m; rotations times the artifact extent)
-    jm, jp, jc = prob.jacobian(m, poses)
-    lever = max(artifact.extent, 1e-3)
-    pose_scale = np.tile(np.r_[np.full(3, 1.0 / lever), np.ones(3)], k)
-    pose_names = [f'pose{j}.{n}' for j in range(k)
-                  for n in ('rx', 'ry', 'rz', 'tx', 'ty', 'tz')]
-    full = np.concatenate([jm, jp * pose_scale], axis=1) * w[:, None]
-    svd_full = singular_value_report(full, list(MACHINE_PARAMETER_NAMES) + pose_names, rtol=rtol)
-    jd = np.concatenate([jm @ nb, jp], axis=1) * w[:, None]
-    jpri = np.concatenate([wp, np.zeros((wp.shape[0], 6 * k))], axis=1)
-    qnames = ([f'q{i + 1}' for i in range(6)] if prior is None
-              else list(MACHINE_PARAMETER_NAMES))
-    svd_datum = singular_value_report(
-        np.concatenate([np.concatenate([jm @ nb, jp * pose_scale], axis=1) * w[:, None],
-                        jpri * np.r_[np.ones(nq), 1.0 / pose_scale]], axis=0),
-        qnames + pose_names, rtol=rtol)
-    if svd_datum['rank'] < svd_datum['n_unknowns']:
-        raise CalibrationError(
-            f'the identification is rank-deficient even with the '
-            f"{'datum' if prior is None else 'prior'} (rank "
-            f"{svd_datum['rank']} of {svd_datum['n_unknowns']}); probe more placements/"
-            'spheres')
-
-    # sandwich covariance: reading noise + artifact calibration uncertainty (+ the prior,
-    # whose whitened residuals have unit covariance)
-    a_inv = np.linalg.inv(jd.T @ jd + jpri.T @ jpri)
-    jcw = jc * w[:, None]
-    noise_w = (data.sigma.reshape(-1) * w) ** 2
-    meat = (jd * noise_w[:, None]).T @ jd + jpri.T @ jpri
-    g = jd.T @ jcw
-    meat += artifact.uncertainty ** 2 * (g @ g.T)
-    cov_p = a_inv @ meat @ a_inv
-    cov_m = nb @ cov_p[:nq, :nq] @ nb.T
+    lin = _Linearisation(prob, m, poses, nb, wp, w)
+    svd_full, svd_datum = lin.identifiability(artifact.extent, prior is not None, rtol)
+    cov_m, predicted = lin.covariance(data.sigma.reshape(-1), artifact.uncertainty, res.size)
     t15 = _machine_to_canonical(nominal, m)
     cov15 = t15 @ cov_m @ t15.T
-
-    # predicted residual scatter: (I - H) Sigma (I - H)^T, unweighted units
-    h = jd @ a_inv @ jd.T   # data rows of the hat matrix (with the prior: shrunk)
-    sig_w = np.diag(noise_w) + artifact.uncertainty ** 2 * (jcw @ jcw.T)
-    ih = np.eye(h.shape[0]) - h
-    res_cov_w = ih @ sig_w @ ih.T
-    predicted = float(np.sqrt(np.sum(np.diag(res_cov_w) / w ** 2) / res.size))
-
-    pose_list = []
-    for j in range(k):
-        rv = rotation_vector(rotation_matrix(poses[j, :3]) @ r0[j])
-        pose_list.append(Pose((float(rv[0]), float(rv[1]), float(rv[2])),
-                              (float(poses[j, 3]), float(poses[j, 4]), float(poses[j, 5]))))
     geometry = geometry_from_machine(nominal, m)
     # consistency: the mapped geometry reproduces the fitted readings
     check = inverse(prob.points(poses), geometry) - res - data.readings
@@ -711,12 +660,114 @@ def identify(data: ProbingData, artifact: Artifact, nominal: Geometry, *,
     return CalibrationResult(
         geometry=geometry, nominal=nominal, machine=m, machine_nominal=m0,
         covariance=0.5 * (cov_m + cov_m.T), covariance_canonical=0.5 * (cov15 + cov15.T),
-        poses=pose_list, residuals=res,
+        poses=_pose_list(poses, r0), residuals=res,
         residual_rms=float(np.sqrt(np.mean(res ** 2))), predicted_residual_rms=predicted,
         svd_full=svd_full, svd_datum=svd_datum, n_targets=int(res.shape[0]),
         source=data.source, artifact=artifact.name, nfev=int(sol.nfev),
         status=str(sol.message), initial_residual_rms=initial_rms,
         method='datum' if prior is None else 'map')
+
+
+def _check_sizes(data: ProbingData, artifact: Artifact) -> None:
+    """Enough equations for the unknowns, and sphere indices within the artifact."""
+    if data.readings.shape[0] * 3 < 6 + 6 * data.n_poses:
+        raise CalibrationError(
+            f'{data.readings.shape[0]} targets give {3 * data.readings.shape[0]} equations '
+            f'for {6 + 6 * data.n_poses} unknowns')
+    if int(data.sphere_index.max()) >= artifact.n_spheres:
+        raise CalibrationError(
+            f'sphere index {int(data.sphere_index.max())} out of range for artifact '
+            f'{artifact.name!r} with {artifact.n_spheres} spheres')
+
+
+def _pose_list(poses: FloatArray, r0: FloatArray) -> list[Pose]:
+    """(K, 6) fitted pose corrections on the initial rotations ``r0`` -> K :class:`Pose`."""
+    pose_list = []
+    for j in range(poses.shape[0]):
+        rv = rotation_vector(rotation_matrix(poses[j, :3]) @ r0[j])
+        pose_list.append(Pose((float(rv[0]), float(rv[1]), float(rv[2])),
+                              (float(poses[j, 3]), float(poses[j, 4]), float(poses[j, 5]))))
+    return pose_list
+
+
+class _Linearisation:
+    """The fit linearised at the solution: identifiability and the sandwich covariance.
+
+    Parameters
+    ----------
+    prob : _Problem
+    m : (9,) array, poses : (K, 6) array
+        The solution.
+    nb : (9, nq) array
+        Basis of the fitted machine directions (the datum's, or the identity).
+    wp : (nw, nq) array
+        Whitened prior rows (zero rows without a prior).
+    w : (3 N,) array, 1/m
+        Weights of the data rows.
+    """
+
+    def __init__(self, prob: _Problem, m: FloatArray, poses: FloatArray, nb: FloatArray,
+                 wp: FloatArray, w: FloatArray) -> None:
+        self.k = prob.K
+        self.nb, self.w = nb, w
+        self.nq = nb.shape[1]
+        self.jm, self.jp, self.jc = prob.jacobian(m, poses)
+        self.jd = np.concatenate([self.jm @ nb, self.jp], axis=1) * w[:, None]
+        self.jpri = np.concatenate([wp, np.zeros((wp.shape[0], 6 * self.k))], axis=1)
+
+    def identifiability(self, extent: float, with_prior: bool, rtol: float
+                        ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """:func:`singular_value_report` without and with the datum (or prior).
+
+        Columns in comparable units (m; rotations times the artifact ``extent``, m).
+        Raises :class:`CalibrationError` if the problem with the datum is rank-deficient.
+        """
+        k, w, jm, jp = self.k, self.w, self.jm, self.jp
+        lever = max(extent, 1e-3)
+        pose_scale = np.tile(np.r_[np.full(3, 1.0 / lever), np.ones(3)], k)
+        pose_names = [f'pose{j}.{n}' for j in range(k)
+                      for n in ('rx', 'ry', 'rz', 'tx', 'ty', 'tz')]
+        full = np.concatenate([jm, jp * pose_scale], axis=1) * w[:, None]
+        svd_full = singular_value_report(full, list(MACHINE_PARAMETER_NAMES) + pose_names,
+                                         rtol=rtol)
+        qnames = (list(MACHINE_PARAMETER_NAMES) if with_prior
+                  else [f'q{i + 1}' for i in range(6)])
+        svd_datum = singular_value_report(
+            np.concatenate([np.concatenate([jm @ self.nb, jp * pose_scale], axis=1)
+                            * w[:, None],
+                            self.jpri * np.r_[np.ones(self.nq), 1.0 / pose_scale]], axis=0),
+            qnames + pose_names, rtol=rtol)
+        if svd_datum['rank'] < svd_datum['n_unknowns']:
+            raise CalibrationError(
+                f'the identification is rank-deficient even with the '
+                f"{'prior' if with_prior else 'datum'} (rank "
+                f"{svd_datum['rank']} of {svd_datum['n_unknowns']}); probe more placements/"
+                'spheres')
+        return svd_full, svd_datum
+
+    def covariance(self, sigma: FloatArray, u_artifact: float, n_residuals: int
+                   ) -> tuple[FloatArray, float]:
+        """(9, 9) machine covariance and the predicted residual rms, m.
+
+        Sandwich covariance: reading noise ``sigma`` (3 N,) m + the artifact calibration
+        uncertainty ``u_artifact`` m (+ the prior, whose whitened residuals have unit
+        covariance); predicted residual scatter: (I - H) Sigma (I - H)^T, unweighted units.
+        """
+        jd, jpri, w = self.jd, self.jpri, self.w
+        a_inv = np.linalg.inv(jd.T @ jd + jpri.T @ jpri)
+        jcw = self.jc * w[:, None]
+        noise_w = (sigma * w) ** 2
+        meat = (jd * noise_w[:, None]).T @ jd + jpri.T @ jpri
+        g = jd.T @ jcw
+        meat += u_artifact ** 2 * (g @ g.T)
+        cov_p = a_inv @ meat @ a_inv
+        cov_m = self.nb @ cov_p[:self.nq, :self.nq] @ self.nb.T
+        h = jd @ a_inv @ jd.T   # data rows of the hat matrix (with the prior: shrunk)
+        sig_w = np.diag(noise_w) + u_artifact ** 2 * (jcw @ jcw.T)
+        ih = np.eye(h.shape[0]) - h
+        res_cov_w = ih @ sig_w @ ih.T
+        predicted = float(np.sqrt(np.sum(np.diag(res_cov_w) / w ** 2) / n_residuals))
+        return cov_m, predicted
 
 
 # ------------------------------------------------------------- virtual machine
