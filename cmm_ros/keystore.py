@@ -30,6 +30,7 @@ import datetime as dt
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 from xml.sax.saxutils import escape
 
 from .wire import published_by, subscribed_by
@@ -178,20 +179,8 @@ def write_keystore(directory: str | os.PathLike[str], *, namespace: str = '',
     KeystoreError
         Directory not empty / not writable, bad arguments.
     """
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.hazmat.primitives.serialization import pkcs7
-    from cryptography.x509.oid import NameOID
-
     root = Path(directory)
-    if not (0 <= domains[0] <= domains[1] <= 232):
-        raise KeystoreError(f'domain range must satisfy 0 <= min <= max <= 232, got {domains}')
-    if not (isinstance(days, int) and 1 <= days <= 36500):
-        raise KeystoreError(f'days must be an integer in [1, 36500], got {days!r}')
-    if root.is_symlink() or (root.exists() and (not root.is_dir() or any(root.iterdir()))):
-        raise KeystoreError(f'{root} exists and is not an empty directory; refusing to write '
-                            'a keystore into it')
+    _check_arguments(root, domains, days)
     start = (now or dt.datetime.now(dt.UTC)).replace(microsecond=0)
     end = start + dt.timedelta(days=days)
     try:
@@ -199,66 +188,122 @@ def write_keystore(directory: str | os.PathLike[str], *, namespace: str = '',
             (root / sub).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise KeystoreError(f'cannot create {root}: {exc.strerror}') from None
-
-    def key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-        return key.private_bytes(serialization.Encoding.PEM,
-                                 serialization.PrivateFormat.PKCS8,
-                                 serialization.NoEncryption())
-
-    def write(path: Path, data: bytes, secret: bool = False) -> None:
-        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, 'O_NOFOLLOW', 0)
-        fd = os.open(path, flags, 0o600 if secret else 0o644)
-        with os.fdopen(fd, 'wb') as f:
-            f.write(data)
-
-    def name(cn: str) -> x509.Name:
-        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = name('cmm_ros keystore CA')
-    ca_cert = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-               .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-               .not_valid_before(start).not_valid_after(end)
-               .add_extension(x509.BasicConstraints(ca=True, path_length=1), critical=True)
-               .add_extension(x509.KeyUsage(True, False, False, False, False, True, True, False,
-                                            False), critical=True)
-               .sign(ca_key, hashes.SHA256()))
-    ca_pem = ca_cert.public_bytes(serialization.Encoding.PEM)
-    write(root / 'public' / 'ca.cert.pem', ca_pem)
-    write(root / 'private' / 'ca.key.pem', key_pem(ca_key), secret=True)
+    ca = _CertificateAuthority('cmm_ros keystore CA', start, end)
+    _write(root / 'public' / 'ca.cert.pem', ca.cert_pem)
+    _write(root / 'private' / 'ca.key.pem', ca.key_pem, secret=True)
     for role in ('identity_ca', 'permissions_ca'):
         os.symlink('ca.cert.pem', root / 'public' / f'{role}.cert.pem')
         os.symlink('ca.key.pem', root / 'private' / f'{role}.key.pem')
-
-    def smime(data: bytes) -> bytes:
-        return (pkcs7.PKCS7SignatureBuilder().set_data(data)
-                .add_signer(ca_cert, ca_key, hashes.SHA256())
-                .sign(serialization.Encoding.SMIME, [pkcs7.PKCS7Options.DetachedSignature]))
-
     enclaves = root / 'enclaves'
     gov = governance_xml(domains).encode()
-    write(enclaves / 'governance.xml', gov)
-    write(enclaves / 'governance.p7s', smime(gov))
+    _write(enclaves / 'governance.xml', gov)
+    _write(enclaves / 'governance.p7s', ca.sign(gov))
     names = []
     for proc_name, process in PROCESSES.items():
         enclave = f'{ENCLAVE_PREFIX}/{proc_name}'
-        d = enclaves / enclave.lstrip('/')
-        d.mkdir(parents=True)
-        key = ec.generate_private_key(ec.SECP256R1())
-        cert = (x509.CertificateBuilder().subject_name(name(enclave)).issuer_name(ca_name)
-                .public_key(key.public_key()).serial_number(x509.random_serial_number())
-                .not_valid_before(start).not_valid_after(end)
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .sign(ca_key, hashes.SHA256()))
-        write(d / 'cert.pem', cert.public_bytes(serialization.Encoding.PEM))
-        write(d / 'key.pem', key_pem(key), secret=True)
         perm = permissions_xml(enclave, process, start, end, namespace, domains).encode()
-        write(d / 'permissions.xml', perm)
-        write(d / 'permissions.p7s', smime(perm))
-        up = os.path.relpath(root, d)
-        os.symlink(os.path.join(os.path.relpath(enclaves, d), 'governance.p7s'),
-                   d / 'governance.p7s')
-        for role in ('identity_ca', 'permissions_ca'):
-            os.symlink(os.path.join(up, 'public', f'{role}.cert.pem'), d / f'{role}.cert.pem')
+        _write_enclave(root, enclave, ca, perm)
         names.append(enclave)
     return names
+
+
+def _check_arguments(root: Path, domains: tuple[int, int], days: int) -> None:
+    """Refuse a bad domain range or validity, and a target that is not an empty directory."""
+    if not (0 <= domains[0] <= domains[1] <= 232):
+        raise KeystoreError(f'domain range must satisfy 0 <= min <= max <= 232, got {domains}')
+    if not (isinstance(days, int) and 1 <= days <= 36500):
+        raise KeystoreError(f'days must be an integer in [1, 36500], got {days!r}')
+    if root.is_symlink() or (root.exists() and (not root.is_dir() or any(root.iterdir()))):
+        raise KeystoreError(f'{root} exists and is not an empty directory; refusing to write '
+                            'a keystore into it')
+
+
+def _write(path: Path, data: bytes, secret: bool = False) -> None:
+    """Create ``path`` (never through a link, never over a file): 0600 if ``secret``."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, 'O_NOFOLLOW', 0)
+    fd = os.open(path, flags, 0o600 if secret else 0o644)
+    with os.fdopen(fd, 'wb') as f:
+        f.write(data)
+
+
+def _write_enclave(root: Path, enclave: str, ca: _CertificateAuthority,
+                   permissions: bytes) -> None:
+    """One enclave directory: its key and certificate, signed permissions, CA links."""
+    enclaves = root / 'enclaves'
+    d = enclaves / enclave.lstrip('/')
+    d.mkdir(parents=True)
+    key_pem, cert_pem = ca.issue(enclave)
+    _write(d / 'cert.pem', cert_pem)
+    _write(d / 'key.pem', key_pem, secret=True)
+    _write(d / 'permissions.xml', permissions)
+    _write(d / 'permissions.p7s', ca.sign(permissions))
+    up = os.path.relpath(root, d)
+    os.symlink(os.path.join(os.path.relpath(enclaves, d), 'governance.p7s'),
+               d / 'governance.p7s')
+    for role in ('identity_ca', 'permissions_ca'):
+        os.symlink(os.path.join(up, 'public', f'{role}.cert.pem'), d / f'{role}.cert.pem')
+
+
+class _CertificateAuthority:
+    """A self-signed ECDSA P-256 CA valid from ``start`` to ``end`` (SHA-256 signatures)."""
+
+    def __init__(self, common_name: str, start: dt.datetime, end: dt.datetime) -> None:
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        self.start, self.end = start, end
+        self.key = ec.generate_private_key(ec.SECP256R1())
+        self.name = _x509_name(common_name)
+        self.cert = (x509.CertificateBuilder().subject_name(self.name).issuer_name(self.name)
+                     .public_key(self.key.public_key())
+                     .serial_number(x509.random_serial_number())
+                     .not_valid_before(start).not_valid_after(end)
+                     .add_extension(x509.BasicConstraints(ca=True, path_length=1), critical=True)
+                     .add_extension(x509.KeyUsage(True, False, False, False, False, True, True,
+                                                  False, False), critical=True)
+                     .sign(self.key, hashes.SHA256()))
+
+    @property
+    def cert_pem(self) -> bytes:
+        from cryptography.hazmat.primitives import serialization
+        return self.cert.public_bytes(serialization.Encoding.PEM)
+
+    @property
+    def key_pem(self) -> bytes:
+        return _key_pem(self.key)
+
+    def issue(self, common_name: str) -> tuple[bytes, bytes]:
+        """A new key and its certificate (not a CA) for ``CN=common_name``, both PEM."""
+        from cryptography import x509
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.asymmetric import ec
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(_x509_name(common_name))
+                .issuer_name(self.name)
+                .public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(self.start).not_valid_after(self.end)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .sign(self.key, hashes.SHA256()))
+        return _key_pem(key), cert.public_bytes(serialization.Encoding.PEM)
+
+    def sign(self, data: bytes) -> bytes:
+        """Detached S/MIME signature of ``data`` (as sros2 signs governance, permissions)."""
+        from cryptography.hazmat.primitives import hashes, serialization
+        from cryptography.hazmat.primitives.serialization import pkcs7
+        return (pkcs7.PKCS7SignatureBuilder().set_data(data)
+                .add_signer(self.cert, self.key, hashes.SHA256())
+                .sign(serialization.Encoding.SMIME, [pkcs7.PKCS7Options.DetachedSignature]))
+
+
+def _key_pem(key: Any) -> bytes:
+    """An unencrypted PKCS8 PEM private key."""
+    from cryptography.hazmat.primitives import serialization
+    return bytes(key.private_bytes(serialization.Encoding.PEM,
+                                   serialization.PrivateFormat.PKCS8,
+                                   serialization.NoEncryption()))
+
+
+def _x509_name(cn: str) -> Any:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
