@@ -48,21 +48,114 @@ def _core(repeats: int) -> dict[str, float]:
     return {'ellipsoid_batch_us': batch * 1e6, 'ellipsoid_single_us': single * 1e6}
 
 
+class _Pusher:
+    """Publishes ``samples`` raw probe/pose messages and times what the executor does."""
+
+    def __init__(self, ex: Any, pub: Any, samples: int, p: np.ndarray,
+                 upper: tuple[float, float, float, float, float, float]) -> None:
+        from ..nodes.messages import ProbeEncoder
+        self.ex, self.pub, self.samples, self.p, self.upper = ex, pub, samples, p, upper
+        self.enc = ProbeEncoder('cmm_frame')
+
+    def push(self, count_fn: Any, min_fraction: float = 0.9) -> float:
+        """CPU seconds per sample until ``count_fn()`` has grown by ``samples``."""
+        ex, pub, samples, p = self.ex, self.pub, self.samples, self.p
+        deadline = time.monotonic() + 10.0
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.01)
+        start_count = count_fn()
+        t0 = time.process_time()
+        for i in range(samples):
+            pub.publish(self.enc.pose(1_000_000_000 + i * 1_000_000, p[0], p[1], p[2],
+                                      self.upper))
+            ex.spin_once(timeout_sec=0)  # taken at once, as a live executor does
+        deadline = time.monotonic() + 20.0
+        while count_fn() - start_count < samples and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.01)
+        got = count_fn() - start_count
+        if got < min_fraction * samples:
+            raise RuntimeError(f'only {got} of {samples} samples arrived')
+        return (time.process_time() - t0) / samples
+
+
+def _null_baseline(ctx: Any, pusher: _Pusher) -> float:
+    """Per-sample cost of a raw subscriber that only counts, s."""
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.qos import QoSProfile
+    base = rclpy.create_node('viz_bench_null', context=ctx)
+    seen = [0]
+
+    def null_cb(data: bytes) -> None:
+        seen[0] += 1
+    sub = base.create_subscription(PoseWithCovarianceStamped, 'probe/pose', null_cb,
+                                   QoSProfile(depth=10), raw=True)
+    pusher.ex.add_node(base)
+    t_null = pusher.push(lambda: seen[0])
+    base.destroy_subscription(sub)
+    pusher.ex.remove_node(base)
+    base.destroy_node()
+    return t_null
+
+
+def _viz_costs(ctx: Any, pusher: _Pusher, cov: np.ndarray, repeats: int
+               ) -> tuple[float, float, float]:
+    """viz_node's per-sample intake and per-call probe / machine marker costs, s."""
+    from ..nodes.messages import ns_to_stamp, pose_with_covariance
+    from ..nodes.viz_node import VizNode
+    p = pusher.p
+    viz = VizNode(context=ctx)
+    pusher.ex.add_node(viz)
+    t_viz = pusher.push(lambda: viz.poses_seen)
+    pose = pose_with_covariance(ns_to_stamp(10**9), 'cmm_frame', p, cov)
+
+    def tick() -> None:
+        for _ in range(50):
+            viz._pub_probe.publish(viz.probe_markers(pose))
+
+    def machine() -> None:
+        for _ in range(50):
+            viz._pub_machine.publish(viz.machine_markers(p))
+    t_tick = median_time(tick, repeats) / 50
+    t_machine = median_time(machine, repeats) / 50
+    pusher.ex.remove_node(viz)
+    viz.destroy_node()
+    return t_viz, t_tick, t_machine
+
+
+def _bridge_cost(ctx: Any, pusher: _Pusher) -> tuple[float, float]:
+    """cmm view's bridge (foxglove-sdk): per-sample cost and the fraction taken (NaN if absent)."""
+    t_bridge = float('nan')
+    got_bridge = float('nan')
+    try:  # raw intake + throttled forwarding
+        from ..view import FoxgloveBridge, start_server
+        server = start_server('127.0.0.1', 0)
+        bridge = FoxgloveBridge({'probe/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped'},
+                                max_rate=30.0, context=ctx)
+        pusher.ex.add_node(bridge)
+        # a viewer keeps the newest: its depth-10 queue may drop under this burst
+        t_bridge = pusher.push(lambda: bridge.received['/probe/pose'], min_fraction=0.5)
+        got_bridge = bridge.received['/probe/pose'] / pusher.samples
+        pusher.ex.remove_node(bridge)
+        bridge.destroy_node()
+        server.stop()
+    except (ImportError, RuntimeError) as exc:
+        print(f'cmm view bridge not measured: {exc}')
+    return t_bridge, got_bridge
+
+
 def _node(samples: int, repeats: int) -> dict[str, float]:
     import rclpy
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from ..nodes.executors import make_executor
-    from ..nodes.messages import ProbeEncoder, ns_to_stamp, pose_with_covariance
-    from ..nodes.viz_node import VizNode
 
     cfg = CmmConfig()
     p = np.array([0.01, 0.02, 0.4])
     cov = np.asarray(output_covariance(p, cfg.geometry, cfg.parameter_covariance)).reshape(3, 3)
     upper = (float(cov[0, 0]), float(cov[0, 1]), float(cov[0, 2]), float(cov[1, 1]),
              float(cov[1, 2]), float(cov[2, 2]))
-    enc = ProbeEncoder('cmm_frame')
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=[])
     out: dict[str, float] = {}
@@ -73,70 +166,10 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
                          history=HistoryPolicy.KEEP_LAST, depth=samples)
         pub = src.create_publisher(PoseWithCovarianceStamped, 'probe/pose', qos)
         ex.add_node(src)
-
-        def push(count_fn: Any, min_fraction: float = 0.9) -> float:
-            deadline = time.monotonic() + 10.0
-            while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
-                ex.spin_once(timeout_sec=0.01)
-            start_count = count_fn()
-            t0 = time.process_time()
-            for i in range(samples):
-                pub.publish(enc.pose(1_000_000_000 + i * 1_000_000, p[0], p[1], p[2], upper))
-                ex.spin_once(timeout_sec=0)  # taken at once, as a live executor does
-            deadline = time.monotonic() + 20.0
-            while count_fn() - start_count < samples and time.monotonic() < deadline:
-                ex.spin_once(timeout_sec=0.01)
-            got = count_fn() - start_count
-            if got < min_fraction * samples:
-                raise RuntimeError(f'only {got} of {samples} samples arrived')
-            return (time.process_time() - t0) / samples
-
-        # baseline: a raw subscriber that only counts
-        base = rclpy.create_node('viz_bench_null', context=ctx)
-        seen = [0]
-
-        def null_cb(data: bytes) -> None:
-            seen[0] += 1
-        sub = base.create_subscription(PoseWithCovarianceStamped, 'probe/pose', null_cb,
-                                       QoSProfile(depth=10), raw=True)
-        ex.add_node(base)
-        t_null = push(lambda: seen[0])
-        base.destroy_subscription(sub)
-        ex.remove_node(base)
-        base.destroy_node()
-
-        viz = VizNode(context=ctx)
-        ex.add_node(viz)
-        t_viz = push(lambda: viz.poses_seen)
-        pose = pose_with_covariance(ns_to_stamp(10**9), 'cmm_frame', p, cov)
-
-        def tick() -> None:
-            for _ in range(50):
-                viz._pub_probe.publish(viz.probe_markers(pose))
-
-        def machine() -> None:
-            for _ in range(50):
-                viz._pub_machine.publish(viz.machine_markers(p))
-        t_tick = median_time(tick, repeats) / 50
-        t_machine = median_time(machine, repeats) / 50
-        ex.remove_node(viz)
-        viz.destroy_node()
-        t_bridge = float('nan')
-        got_bridge = float('nan')
-        try:  # cmm view's bridge (foxglove-sdk): raw intake + throttled forwarding
-            from ..view import FoxgloveBridge, start_server
-            server = start_server('127.0.0.1', 0)
-            bridge = FoxgloveBridge({'probe/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped'},
-                                    max_rate=30.0, context=ctx)
-            ex.add_node(bridge)
-            # a viewer keeps the newest: its depth-10 queue may drop under this burst
-            t_bridge = push(lambda: bridge.received['/probe/pose'], min_fraction=0.5)
-            got_bridge = bridge.received['/probe/pose'] / samples
-            ex.remove_node(bridge)
-            bridge.destroy_node()
-            server.stop()
-        except (ImportError, RuntimeError) as exc:
-            print(f'cmm view bridge not measured: {exc}')
+        pusher = _Pusher(ex, pub, samples, p, upper)
+        t_null = _null_baseline(ctx, pusher)
+        t_viz, t_tick, t_machine = _viz_costs(ctx, pusher, cov, repeats)
+        t_bridge, got_bridge = _bridge_cost(ctx, pusher)
         ex.remove_node(src)
         src.destroy_node()
         ex.shutdown()
