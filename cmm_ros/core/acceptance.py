@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .arrays import FloatArray
 from .artifact import Artifact, Pose, best_fit_rigid
 from .decision import FAIL, PASS, UNDECIDED, decide, overall
 from .errormodel import jacobian
@@ -66,8 +67,6 @@ __all__ = [
     'run_position_test',
     'length_test_uncertainty',
 ]
-
-FloatArray = NDArray[np.float64]
 
 #: MPE constant term A, m (0.3 um).
 DEFAULT_MPE_A = 0.3e-6

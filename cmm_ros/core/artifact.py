@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 import yaml
-from numpy.typing import NDArray
 
+from .arrays import FloatArray, IntArray
 from .yaml_io import read_yaml
 
 __all__ = [
@@ -61,9 +61,6 @@ __all__ = [
     'target_name',
     'parse_target_name',
 ]
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
 
 
 class ArtifactError(ValueError):

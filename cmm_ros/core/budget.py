@@ -26,8 +26,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .arrays import FloatArray
 from .errormodel import jacobian, validate_parameter_covariance
 from .geometry import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, Geometry
 from .kinematics import as_points
@@ -35,7 +35,6 @@ from .kinematics import as_points
 __all__ = ['BudgetRow', 'Budget', 'RegionBudget', 'budget', 'region_budget', 'SortKey',
            'group_of']
 
-FloatArray = NDArray[np.float64]
 SortKey = Literal['max', 'x', 'y', 'z']
 _AXES = ('x', 'y', 'z')
 

@@ -61,6 +61,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from .arrays import FloatArray, IntArray
 from .artifact import (
     Artifact,
     ArtifactError,
@@ -92,9 +93,6 @@ __all__ = [
     'virtual_machine',
     'virtual_setup',
 ]
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
 
 #: Order of the nine kinematic machine parameters.
 MACHINE_PARAMETER_NAMES: tuple[str, ...] = (

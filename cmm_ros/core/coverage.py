@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import beta
 
+from .arrays import FloatArray
 from .errormodel import K95_3D, KinematicsModel
 from .geometry import Geometry, Tolerances
 from .kinematics import physical_lengths
@@ -50,8 +51,6 @@ __all__ = [
     'calibration_coverage',
     'ENVELOPE_POINT_NAMES',
 ]
-
-FloatArray = NDArray[np.float64]
 
 #: Names of the points of :func:`envelope_points`, in order.
 ENVELOPE_POINT_NAMES: tuple[str, ...] = (

@@ -33,6 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import stats
 
+from .arrays import BoolArray, FloatArray
 from .config import CmmConfig
 from .errormodel import output_covariance
 from .gum_inputs import InputDistribution, InputModel, input_model
@@ -46,9 +47,6 @@ __all__ = [
     'Evaluation', 'evaluate', 'GridValidation', 'validate_grid', 'Table1Explanation',
     'explain_table1', 'DEFAULT_MAX_TRIALS', 'VALIDATION_TOLERANCE_SCALE',
 ]
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 #: Default hard cap on the adaptive Monte Carlo trials (memory: 12 bytes per trial).
 DEFAULT_MAX_TRIALS = 10_000_000
@@ -736,7 +734,6 @@ class Table1Explanation:
     ratio: dict[tuple[str, str], FloatArray]
     expected: dict[tuple[str, str], float]
     best: tuple[str, str]
-
 
 #: analytic conventions: label -> sigma / eps
 TABLE1_ANALYTIC: dict[str, float] = {

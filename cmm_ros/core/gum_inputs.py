@@ -29,9 +29,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy import special
 
+from .arrays import FloatArray
 from .config import CmmConfig
 from .geometry import PARAMETER_NAMES, GeometryError
 from .montecarlo import sample_parameters
@@ -39,7 +39,6 @@ from .montecarlo import sample_parameters
 __all__ = ['InputDistribution', 'InputModelError', 'InputModel', 'validate_correlation',
            'load_correlation', 'copula_correlation', 'input_model']
 
-FloatArray = NDArray[np.float64]
 InputDistribution = Literal['normal', 'rectangular']
 
 

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .arrays import BoolArray, FloatArray
 from .geometry import Geometry
 
 __all__ = [
@@ -35,9 +36,6 @@ __all__ = [
     'forward_masked',
     'forward_ab',
 ]
-
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 
 class KinematicsError(ValueError):

@@ -30,16 +30,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .arrays import FloatArray
 from .geometry import Geometry
 
 __all__ = ['BASE_FRAME', 'BASE_TO_CMM', 'ENVELOPE_CENTRE', 'ENVELOPE_SIZE',
            'covariance_ellipsoid', 'rotation_to_quaternion', 'quaternion_to_rotation',
            'ellipsoid_covariance', 'machine_segments', 'envelope_segments',
            'triangle_segments', 'cmm_to_base']
-
-FloatArray = NDArray[np.float64]
 
 #: Name of the z-up base frame (REP 103/105); parent of ``cmm_frame``.
 BASE_FRAME = 'cmm_base'

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from .arrays import BoolArray, FloatArray, Int64Array
 from .errormodel import output_covariance, validate_parameter_covariance
 from .geometry import Geometry
 from .kinematics import as_points, forward_masked, physical_lengths
@@ -37,10 +37,6 @@ __all__ = [
     'CubeFit', 'cube_fit', 'largest_centred_cube', 'submicron_envelope',
     'SubmicronEnvelope', 'ENVELOPE_SIDE',
 ]
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
 
 #: Reason codes of :func:`reachability` (index = code).
 REASONS: tuple[str, ...] = ('reachable', 'z<=0', 'outside_frame', 'leg_below_min',
@@ -63,8 +59,8 @@ class Reachability:
     """
 
     reachable: BoolArray
-    code: IntArray
-    leg: IntArray
+    code: Int64Array
+    leg: Int64Array
     lengths: FloatArray
 
     @property
