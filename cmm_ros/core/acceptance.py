@@ -264,8 +264,25 @@ def predicted_length_sigma(geometry: Geometry, covariance: Any, *,
     return np.asarray(np.sqrt(np.clip(var, 0.0, None)))
 
 
+class _ErrorMagnitudes:
+    """``norms`` and ``max_error`` of the (..., 3) error vectors of a test result."""
+
+    def _error_vectors(self) -> FloatArray:
+        raise NotImplementedError
+
+    @property
+    def norms(self) -> FloatArray:
+        """3-D error magnitudes, m: (N,) for an artifact check, (N, R) for a position test."""
+        return np.asarray(np.linalg.norm(self._error_vectors(), axis=-1))
+
+    @property
+    def max_error(self) -> float:
+        """Largest 3-D error magnitude, m."""
+        return float(self.norms.max())
+
+
 @dataclass(frozen=True)
-class ArtifactCheck:
+class ArtifactCheck(_ErrorMagnitudes):
     """Errors of a measured artifact after a best-fit rigid alignment (SI units).
 
     Attributes
@@ -277,13 +294,8 @@ class ArtifactCheck:
     deviations: FloatArray
     artifact: str
 
-    @property
-    def norms(self) -> FloatArray:
-        return np.asarray(np.linalg.norm(self.deviations, axis=1))
-
-    @property
-    def max_error(self) -> float:
-        return float(self.norms.max())
+    def _error_vectors(self) -> FloatArray:
+        return self.deviations
 
     @property
     def rms_error(self) -> float:
@@ -367,7 +379,7 @@ def position_test_uncertainty(points: Any, model: Geometry, *, samples: int,
 
 
 @dataclass(frozen=True)
-class PositionTestResult:
+class PositionTestResult(_ErrorMagnitudes):
     """Outcome of :func:`run_position_test` (SI units).
 
     Attributes
@@ -394,14 +406,8 @@ class PositionTestResult:
     reference_uncertainty: float
     predicted_repeatability: FloatArray
 
-    @property
-    def norms(self) -> FloatArray:
-        """(N, R) 3-D error magnitudes, m."""
-        return np.asarray(np.linalg.norm(self.errors, axis=2))
-
-    @property
-    def max_error(self) -> float:
-        return float(self.norms.max())
+    def _error_vectors(self) -> FloatArray:
+        return self.errors
 
     @property
     def rms_xyz(self) -> FloatArray:

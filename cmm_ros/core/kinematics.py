@@ -66,13 +66,17 @@ def _as_batch(value: Any, what: str, unit: str) -> tuple[FloatArray, bool]:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise KinematicsError(f'{what} must have shape (3,) or (N, 3) in {unit}, got {arr.shape}')
-    bad = ~np.isfinite(arr).all(axis=1)
+    _reject_rows(arr, ~np.isfinite(arr).all(axis=1), f'{what} must be finite')
+    return arr, single
+
+
+def _reject_rows(arr: FloatArray, bad: BoolArray, requirement: str) -> None:
+    """Raise :class:`KinematicsError` naming how many rows of ``arr`` are ``bad``, and the first."""
     if bad.any():
         idx = np.flatnonzero(bad)
         raise KinematicsError(
-            f'{what} must be finite; {idx.size} sample(s) are not, first at index {idx[0]}: '
+            f'{requirement}; {idx.size} sample(s) are not, first at index {idx[0]}: '
             f'{arr[idx[0]].tolist()}')
-    return arr, single
 
 
 def as_points(points: Any) -> tuple[FloatArray, bool]:
@@ -83,12 +87,7 @@ def as_points(points: Any) -> tuple[FloatArray, bool]:
 def as_legs(legs: Any) -> tuple[FloatArray, bool]:
     """Validate leg readings: (N, 3) float array (m), all > 0, and whether input was 1-D."""
     arr, single = _as_batch(legs, 'legs', 'm')
-    bad = (arr <= 0.0).any(axis=1)
-    if bad.any():
-        idx = np.flatnonzero(bad)
-        raise KinematicsError(
-            f'leg lengths must be > 0 m; {idx.size} sample(s) are not, first at index '
-            f'{idx[0]}: {arr[idx[0]].tolist()}')
+    _reject_rows(arr, np.asarray((arr <= 0.0).any(axis=1)), 'leg lengths must be > 0 m')
     return arr, single
 
 

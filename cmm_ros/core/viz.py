@@ -51,13 +51,19 @@ ENVELOPE_CENTRE: tuple[float, float, float] = (0.0, 0.0, 0.4)
 ENVELOPE_SIZE = 0.100
 
 
-def _as_cov_batch(cov: Any) -> tuple[FloatArray, bool]:
-    c = np.asarray(cov, dtype=float)
-    single = c.ndim == 2
+def _as_3x3_batch(value: Any, what: str) -> tuple[FloatArray, bool]:
+    """(N, 3, 3) float array of ``value`` (3, 3) or (N, 3, 3), and whether it was one matrix."""
+    arr = np.asarray(value, dtype=float)
+    single = arr.ndim == 2
     if single:
-        c = c[None]
-    if c.ndim != 3 or c.shape[1:] != (3, 3):
-        raise ValueError(f'covariance must be (3, 3) or (N, 3, 3), got shape {c.shape}')
+        arr = arr[None]
+    if arr.ndim != 3 or arr.shape[1:] != (3, 3):
+        raise ValueError(f'{what} must be (3, 3) or (N, 3, 3), got shape {arr.shape}')
+    return arr, single
+
+
+def _as_cov_batch(cov: Any) -> tuple[FloatArray, bool]:
+    c, single = _as_3x3_batch(cov, 'covariance')
     if not np.isfinite(c).all():
         raise ValueError('covariance has non-finite entries')
     return c, single
@@ -76,12 +82,7 @@ def rotation_to_quaternion(rot: Any) -> FloatArray:
     (4,) or (N, 4) float array
         Unit quaternions with w >= 0.
     """
-    r = np.asarray(rot, dtype=float)
-    single = r.ndim == 2
-    if single:
-        r = r[None]
-    if r.ndim != 3 or r.shape[1:] != (3, 3):
-        raise ValueError(f'rotation must be (3, 3) or (N, 3, 3), got shape {r.shape}')
+    r, single = _as_3x3_batch(rot, 'rotation')
     # Shepperd's method: pick the largest of 4 w^2, 4 x^2, 4 y^2, 4 z^2 for stability
     tr = np.trace(r, axis1=1, axis2=2)
     d = np.stack([tr, r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]], axis=1)
