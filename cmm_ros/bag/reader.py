@@ -39,7 +39,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from numpy.typing import NDArray
 
-from ..core.yaml_io import YamlAliasError, safe_load_text
+from ..core.yaml_io import YamlAliasError, load_text
 from ..wire import LEG_NAMES, cdr
 from .qos import QosError, parse_qos_profiles
 from .writer import ROSBAG2_METADATA_NAME, SESSION_METADATA_NAME
@@ -320,12 +320,7 @@ def _damaged(p: Path) -> BagReadError:
 
 
 def _yaml_doc(text: str, what: str) -> Any:
-    try:
-        return safe_load_text(text)
-    except YamlAliasError as exc:
-        raise BagReadError(f'{what} metadata refused: {exc}') from None
-    except yaml.YAMLError as exc:
-        raise BagReadError(f'{what} metadata is not valid YAML: {exc}') from None
+    return load_text(text, f'{what} metadata', BagReadError)
 
 
 def _session_from_metadata(md: dict[str, str]) -> dict[str, Any] | None:

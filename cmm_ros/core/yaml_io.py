@@ -7,7 +7,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ['read_yaml', 'safe_load_text', 'YamlAliasError', 'NoAliasDumper']
+__all__ = ['read_yaml', 'load_text', 'safe_load_text', 'YamlAliasError', 'NoAliasDumper']
 
 
 class YamlAliasError(yaml.YAMLError):
@@ -62,9 +62,26 @@ def read_yaml(path: str | Path, what: str, error: type[Exception] = ValueError) 
         text = path.read_text()
     except OSError as exc:
         raise error(f'cannot read {what} {path}: {exc.strerror}') from exc
+    return load_text(text, f'{what} {path}', error)
+
+
+def load_text(text: str, what: str, error: type[Exception] = ValueError) -> Any:
+    """The parsed content of the YAML document ``text`` (aliases refused).
+
+    Parameters
+    ----------
+    text : str
+    what : str
+        What the document is, for the messages (``'plan plan.yaml'``, ``'session
+        metadata'``...).
+    error : exception type
+        Raised as ``error('<what> refused: <alias>')`` or
+        ``error('<what> is not valid YAML: <parser message>')``, the parser's error
+        chained.
+    """
     try:
         return safe_load_text(text)
     except YamlAliasError as exc:
-        raise error(f'{what} {path} refused: {exc}') from None
+        raise error(f'{what} refused: {exc}') from None
     except yaml.YAMLError as exc:
-        raise error(f'{what} {path} is not valid YAML: {exc}') from exc
+        raise error(f'{what} is not valid YAML: {exc}') from exc
