@@ -211,6 +211,27 @@ def machine_info() -> dict[str, Any]:
 KIN_PARAMS: list[str | None] = [None]
 
 
+def start_run(args: Any, say: Callable[[str], None]) -> dict[str, Any]:
+    """Begin a suite run: take ``--kin-params`` into :data:`KIN_PARAMS`, report the machine.
+
+    Returns
+    -------
+    dict
+        :func:`machine_info` at the start (quoted in the results).
+    """
+    KIN_PARAMS[0] = getattr(args, 'kin_params', None)
+    if KIN_PARAMS[0] is not None:
+        say(f'kinematics_node parameters: {KIN_PARAMS[0]}')
+    return report_machine(say)
+
+
+def report_machine(say: Callable[[str], None]) -> dict[str, Any]:
+    """:func:`machine_info`, said on one line."""
+    info = machine_info()
+    say(f'machine: {info["nproc"]} CPU(s), {info["cpu"]}, load average {info["loadavg"]}')
+    return info
+
+
 def kin_overrides() -> list[Any]:
     """In-process ``parameter_overrides`` of the benchmarked kinematics_node."""
     if KIN_PARAMS[0] is None:

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 from ._ros import (
-    KIN_PARAMS,
     Proc,
     exe,
     kin_overrides,
@@ -34,6 +33,7 @@ from ._ros import (
     make_executor,
     median,
     spin_for,
+    start_run,
 )
 
 SUITE_NAME = 'batch'
@@ -240,11 +240,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if not 1 <= b <= 1_000_000:
             raise ValueError(f'--block-sizes: {b} outside [1, 1e6]')
     say = (lambda s: None) if getattr(args, 'json', False) else print
-    KIN_PARAMS[0] = getattr(args, 'kin_params', None)
-    if KIN_PARAMS[0] is not None:
-        say(f'kinematics_node parameters: {KIN_PARAMS[0]}')
-    info = machine_info()
-    say(f'machine: {info["nproc"]} CPU(s), {info["cpu"]}, load average {info["loadavg"]}')
+    info = start_run(args, say)
     results: dict[str, Any] = {'suite': SUITE_NAME, 'machine': info, 'rate_hz': rate,
                                'duration_s': duration, 'runs': {}}
     with tempfile.TemporaryDirectory(prefix='cmm-bench-') as tmp:

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ._ros import Proc, exe, machine_info, median, spin_until
+from ._ros import Proc, exe, machine_info, median, report_machine, spin_until
 
 SUITE_NAME = 'recording'
 
@@ -290,8 +290,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if not 100 <= n <= 2_000_000:
         raise ValueError(f'--rec-samples must be in [100, 2000000], got {n!r}')
     say = (lambda s: None) if getattr(args, 'json', False) else print
-    info = machine_info()
-    say(f'machine: {info["nproc"]} CPU(s), {info["cpu"]}, load average {info["loadavg"]}')
+    info = report_machine(say)
     results: dict[str, Any] = {'suite': SUITE_NAME, 'machine': info, 'recorder': {},
                                'repeats': repeats}
     with tempfile.TemporaryDirectory(prefix='cmm-bench-rec-') as tmp:

@@ -26,7 +26,6 @@ from typing import Any
 
 from ._ros import (
     EXECUTORS,
-    KIN_PARAMS,
     Proc,
     StampSink,
     exe,
@@ -35,6 +34,7 @@ from ._ros import (
     machine_info,
     make_echo_node,
     spin_for,
+    start_run,
 )
 from ._ros import median as _median
 
@@ -183,11 +183,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     repeats = int(getattr(args, 'repeats', 3))
     quiet = bool(getattr(args, 'json', False))
     say = (lambda s: None) if quiet else print
-    KIN_PARAMS[0] = getattr(args, 'kin_params', None)
-    if KIN_PARAMS[0] is not None:
-        say(f'kinematics_node parameters: {KIN_PARAMS[0]}')
-    info = machine_info()
-    say(f'machine: {info["nproc"]} CPU(s), {info["cpu"]}, load average {info["loadavg"]}')
+    info = start_run(args, say)
     results: dict[str, Any] = {'suite': SUITE_NAME, 'machine': info, 'repeats': repeats,
                                'duration_s': duration, 'inprocess': {}, 'multiprocess': {}}
     configs: list[tuple[str, str]] = [('inprocess', k) for k in kinds]
