@@ -1,4 +1,4 @@
-"""Helpers shared by the ``cmm`` sub-commands: config options, output, units."""
+"""Helpers shared by the ``cmm`` sub-commands: commands, config and simulation options, output."""
 
 from __future__ import annotations
 
@@ -12,11 +12,20 @@ from typing import Any
 
 import numpy as np
 
+from .._share import config_dir
 from ..core.config import CmmConfig, load_config
 from ..core.geometry import PRESETS
 
-__all__ = ['CliError', 'add_config_arguments', 'add_output_arguments', 'config_from_args',
-           'emit', 'table', 'to_jsonable', 'point_argument', 'progress']
+__all__ = ['CliError', 'add_command', 'add_config_arguments', 'add_output_arguments',
+           'add_simulation_arguments', 'config_from_args', 'emit', 'table', 'to_jsonable',
+           'point_argument', 'progress', 'ARTIFACTS', 'DEFAULT_ARTIFACT']
+
+#: The shipped artifact descriptions (source tree, else the installed share: cmm_ros._share).
+ARTIFACTS = config_dir('artifacts') / 'artifacts'
+#: The calibration artifact of the commands that calibrate: the 5 x 5 ball plate.
+DEFAULT_ARTIFACT = ARTIFACTS / 'ball_plate_5x5_20mm.yaml'
+#: Interferometer noise per reading of the seeded virtual machine, m (the simulator's).
+DEFAULT_NOISE = 1e-9
 
 
 class CliError(Exception):
@@ -35,11 +44,72 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                    help='treat each tolerance as a rectangular +-eps (sigma = eps/sqrt 3)')
 
 
-def add_output_arguments(parser: argparse.ArgumentParser, plot: bool = True) -> None:
-    """--json (SI units, machine output) and optionally --plot FILE.png."""
-    parser.add_argument('--json', action='store_true', help='machine-readable output, SI units')
+def add_output_arguments(parser: argparse.ArgumentParser, plot: bool | str = True,
+                         json_help: str = 'machine-readable output, SI units') -> None:
+    """--json (SI units, machine output) and optionally --plot FILE.png (``plot``: its help)."""
+    parser.add_argument('--json', action='store_true', help=json_help)
     if plot:
-        parser.add_argument('--plot', type=Path, metavar='FILE.png', help='write a figure')
+        parser.add_argument('--plot', type=Path, metavar='FILE.png',
+                            help=plot if isinstance(plot, str) else 'write a figure')
+
+
+def add_command(sub: argparse._SubParsersAction, name: str, func: Any, *,
+                point: bool | Sequence[float] = False, config: bool = True,
+                output: bool = True, plot: bool | str = False,
+                json_help: str = 'machine-readable output, SI units',
+                **parser_kw: Any) -> argparse.ArgumentParser:
+    """A sub-command ``name`` run by ``func(args)`` with the usual options.
+
+    Parameters
+    ----------
+    sub : the sub-parsers of ``cmm``
+    name : str
+    func : callable
+        ``func(args) -> int`` (the exit status).
+    point : bool or (3,) sequence of float, m
+        Add ``--point X Y Z``: required if True, else with this default.
+    config, output : bool
+        Add :func:`add_config_arguments`, :func:`add_output_arguments`.
+    plot : bool or str
+        With ``output``: add ``--plot`` (a str is its help).
+    json_help : str
+        With ``output``: the help of ``--json``.
+    **parser_kw
+        ``help``, ``description``... of the sub-parser.
+    """
+    p = sub.add_parser(name, **parser_kw)
+    if point is True:
+        point_argument(p)
+    elif point is not False:
+        point_argument(p, required=False, default=point)
+    if config:
+        add_config_arguments(p)
+    if output:
+        add_output_arguments(p, plot=plot, json_help=json_help)
+    p.set_defaults(func=func)
+    return p
+
+
+def add_simulation_arguments(parser: Any, *, seed: str | None = None,
+                             artifact: str | None = None, samples: str | None = None,
+                             noise: str | None = None) -> None:
+    """The options of a run on the seeded virtual machine; each given help adds its option.
+
+    ``--seed S`` (int, 0), ``--artifact FILE`` (:data:`DEFAULT_ARTIFACT`), ``--samples N``
+    (readings averaged per probed point, 100), ``--noise SIGMA`` (interferometer noise per
+    reading, m, :data:`DEFAULT_NOISE`): one type, default and metavar for every command.
+    An empty help adds the option without a help text. ``parser`` may be an argument group.
+    """
+    if seed is not None:
+        parser.add_argument('--seed', type=int, default=0, help=seed or None)
+    if artifact is not None:
+        parser.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE',
+                            help=artifact or None)
+    if samples is not None:
+        parser.add_argument('--samples', type=int, default=100, help=samples or None)
+    if noise is not None:
+        parser.add_argument('--noise', type=float, default=DEFAULT_NOISE, metavar='SIGMA',
+                            help=noise)
 
 
 def config_from_args(args: argparse.Namespace, *, live: bool = False) -> CmmConfig:

@@ -7,6 +7,8 @@ only when ``--plot`` is given (through :mod:`cmm_ros.plots`).
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,16 +26,7 @@ from ..core.workspace import (
     volume,
     z_range,
 )
-from ._common import (
-    CliError,
-    add_config_arguments,
-    add_output_arguments,
-    config_from_args,
-    emit,
-    point_argument,
-    progress,
-    table,
-)
+from ._common import CliError, add_command, config_from_args, emit, progress, table
 
 #: The source's evaluation points (Table 1), m.
 SOURCE_POINTS = ((0.0, 0.0, 0.350), (0.050, 0.050, 0.350))
@@ -41,60 +34,58 @@ SOURCE_POINTS = ((0.0, 0.0, 0.350), (0.050, 0.050, 0.350))
 SOURCE_ENVELOPE_CENTRE = 0.400
 
 
-def _common(p: argparse.ArgumentParser, plot: bool = True) -> None:
-    add_config_arguments(p)
-    add_output_arguments(p, plot=plot)
-
-
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser('sigma', help='analytic sigma x, y, z and covariance at a point')
-    point_argument(p)
-    _common(p, plot=False)
-    p.set_defaults(func=_sigma)
+    add_command(sub, 'sigma', _sigma, point=True,
+                help='analytic sigma x, y, z and covariance at a point')
 
-    p = sub.add_parser('montecarlo', help='Monte Carlo sigma and mean shift at a point')
-    point_argument(p)
+    p = add_command(sub, 'montecarlo', _montecarlo, point=True, plot=True,
+                    help='Monte Carlo sigma and mean shift at a point')
     p.add_argument('--trials', type=int, default=DEFAULT_TRIALS,
                    help=f'number of trials (default {DEFAULT_TRIALS})')
     p.add_argument('--seed', type=int, default=0, help='random seed (default 0)')
     p.add_argument('--distribution', choices=('normal', 'uniform'), default='normal',
                    help='normal: sigma = eps/k; uniform: +-eps')
-    _common(p)
-    p.set_defaults(func=_montecarlo)
 
-    p = sub.add_parser('workspace', help='z-range, volume, envelope fit, largest cube')
+    p = add_command(sub, 'workspace', _workspace, plot=True,
+                    help='z-range, volume, envelope fit, largest cube')
     p.add_argument('--envelope', type=float, default=ENVELOPE_SIDE, metavar='SIDE',
                    help='side of the work envelope cube, m (default 0.1)')
     p.add_argument('--threshold', type=float, default=1e-6, metavar='SIGMA',
                    help='sigma threshold of the submicron envelope, m (default 1e-6)')
     p.add_argument('--grid', type=int, default=800,
                    help='volume integration cells along the frame (default 800)')
-    _common(p)
-    p.set_defaults(func=_workspace)
 
-    p = sub.add_parser('sigma-z', help='sigma along the z-axis for eps_l = 1 and 2 um')
+    p = add_command(sub, 'sigma-z', _sigma_z, plot=True,
+                    help='sigma along the z-axis for eps_l = 1 and 2 um')
     p.add_argument('--n', type=int, default=60, help='number of z values (default 60)')
-    _common(p)
-    p.set_defaults(func=_sigma_z)
 
-    p = sub.add_parser('sigma-map', help='sigma x, y over the -50..50 mm square at height z')
+    p = add_command(sub, 'sigma-map', _sigma_map, plot=True,
+                    help='sigma x, y over the -50..50 mm square at height z')
     p.add_argument('--z', type=float, default=0.4, help='height, m (default 0.4)')
     p.add_argument('--half', type=float, default=0.05, help='half side of the square, m')
     p.add_argument('--n', type=int, default=21, help='grid points per side (default 21)')
-    _common(p)
-    p.set_defaults(func=_sigma_map)
 
-    p = sub.add_parser('compare', help='analytic vs Monte Carlo sigma (source Table 1)')
+    p = add_command(sub, 'compare', _compare,
+                    help='analytic vs Monte Carlo sigma (source Table 1)')
     p.add_argument('--trials', type=int, default=DEFAULT_TRIALS)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--distribution', choices=('normal', 'uniform'), default='normal')
-    _common(p, plot=False)
-    p.set_defaults(func=_compare)
 
 
 def _cfg_info(cfg: CmmConfig) -> dict[str, Any]:
     return {'geometry': cfg.geometry.name, 'convention': cfg.convention,
             'coverage_factor': cfg.coverage_factor}
+
+
+def _emit_plotted(args: argparse.Namespace, human: str, data: dict[str, Any],
+                  draw: Callable[[Path], None]) -> int:
+    """Emit the result; with --plot FILE first ``draw(FILE)`` and say so (``data['plot']``)."""
+    if args.plot is not None:
+        draw(args.plot)
+        human += f'\nwrote {args.plot}'
+        data['plot'] = args.plot
+    emit(args, human, data)
+    return 0
 
 
 def _check_reachable(point: np.ndarray, cfg: CmmConfig) -> tuple[bool, str]:
@@ -220,15 +211,13 @@ def _workspace(args: argparse.Namespace) -> int:
                             'fits': bool(src.reachable.all())},
         'largest_cube': largest.to_dict(), 'submicron_envelope': sub.to_dict(),
         **_cfg_info(cfg)}
-    if args.plot is not None:
+
+    def draw(path: Path) -> None:
         from ..plots import plot_workspace
         placed = env.z_centre if env.z_centre is not None else SOURCE_ENVELOPE_CENTRE
-        plot_workspace(boundary_surfaces(g), args.plot, envelope=(args.envelope, placed),
+        plot_workspace(boundary_surfaces(g), path, envelope=(args.envelope, placed),
                        fits=env.fits, title=f'reachable workspace, preset {g.name}')
-        lines.append(f'wrote {args.plot}')
-        data['plot'] = args.plot
-    emit(args, '\n'.join(lines), data)
-    return 0
+    return _emit_plotted(args, '\n'.join(lines), data, draw)
 
 
 def _cube_corners_and_faces(side: float, zc: float, m: int = 11) -> np.ndarray:
@@ -263,13 +252,11 @@ def _sigma_z(args: argparse.Namespace) -> int:
                      rows))
     data: dict[str, Any] = {'z': z, 'eps_l': list(eps_list),
                             'sigma': [curves[k] for k in labels], **_cfg_info(cfg)}
-    if args.plot is not None:
+
+    def draw(path: Path) -> None:
         from ..plots import plot_sigma_z
-        plot_sigma_z(z, curves, args.plot, title=f'sigma along the z-axis, {cfg.geometry.name}')
-        human += f'\nwrote {args.plot}'
-        data['plot'] = args.plot
-    emit(args, human, data)
-    return 0
+        plot_sigma_z(z, curves, path, title=f'sigma along the z-axis, {cfg.geometry.name}')
+    return _emit_plotted(args, human, data, draw)
 
 
 # ---------------------------------------------------------------- sigma-map
@@ -313,14 +300,12 @@ def _sigma_map(args: argparse.Namespace) -> int:
                       'corner max (um)'], rows))
     data: dict[str, Any] = {'z': args.z, 'x': x, 'y': y, 'sigma_x': sx, 'sigma_y': sy,
                             'sigma_z': sz, 'summary': summary, **_cfg_info(cfg)}
-    if args.plot is not None:
+
+    def draw(path: Path) -> None:
         from ..plots import plot_sigma_map
-        plot_sigma_map(x, y, sx, sy, args.plot,
+        plot_sigma_map(x, y, sx, sy, path,
                        title=f'z = {args.z * 1e3:g} mm, preset {cfg.geometry.name}')
-        human += f'\nwrote {args.plot}'
-        data['plot'] = args.plot
-    emit(args, human, data)
-    return 0
+    return _emit_plotted(args, human, data, draw)
 
 
 # ---------------------------------------------------------------- compare

@@ -10,29 +10,18 @@ import numpy as np
 from ..core.budget import budget, region_budget
 from ..core.geometry import PARAMETER_GROUPS
 from ..core.workspace import ENVELOPE_SIDE, cube_fit, reachability
-from ._common import (
-    CliError,
-    add_config_arguments,
-    add_output_arguments,
-    config_from_args,
-    emit,
-    point_argument,
-    table,
-)
+from ._common import CliError, add_command, config_from_args, emit, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser('budget', help='per-parameter / per-group uncertainty budget (GUM)')
-    point_argument(p)
+    p = add_command(sub, 'budget', _budget, point=True,
+                    help='per-parameter / per-group uncertainty budget (GUM)')
     p.add_argument('--sort', choices=('max', 'x', 'y', 'z'), default='max',
                    help='order rows by the largest percentage over axes, or one axis')
     p.add_argument('--csv', type=Path, metavar='FILE', help='write the budget as CSV (SI)')
     p.add_argument('--markdown', type=Path, metavar='FILE', help='write the budget as Markdown')
     p.add_argument('--region', action='store_true',
                    help='also summarise the groups over the 100 mm envelope (9^3 grid)')
-    add_config_arguments(p)
-    add_output_arguments(p, plot=False)
-    p.set_defaults(func=_budget)
 
 
 def _budget(args: argparse.Namespace) -> int:

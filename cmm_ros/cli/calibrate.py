@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .._share import config_dir
 from ..core.acceptance import (
     DEFAULT_MPE_A,
     DEFAULT_MPE_K,
@@ -64,12 +63,17 @@ from ..core.config import CmmConfig, load_config, read_ros_parameters
 from ..core.geometry import Geometry, preset
 from ..core.simulator import PICOMETRE
 from ..core.yaml_io import read_yaml
-from ._common import CliError, add_config_arguments, add_output_arguments, config_from_args, emit
+from ._common import (
+    ARTIFACTS,
+    CliError,
+    add_command,
+    add_simulation_arguments,
+    config_from_args,
+    emit,
+)
 from ._common import table as make_table
 
-REPO_CONFIG = config_dir('artifacts')  # source tree, else the installed share (cmm_ros._share)
-DEFAULT_ARTIFACT = REPO_CONFIG / 'artifacts' / 'ball_plate_5x5_20mm.yaml'
-DEFAULT_VALIDATION = REPO_CONFIG / 'artifacts' / 'validation_cube_3x3x3_35mm.yaml'
+DEFAULT_VALIDATION = ARTIFACTS / 'validation_cube_3x3x3_35mm.yaml'
 #: Placement of the validation artifact (rotated 20 deg about z, tilted 3 deg about x).
 VALIDATION_POSE = Pose((0.05, 0.0, math.radians(20.0)), (0.003, -0.002, 0.400))
 #: Interferometer rate assumed to turn a plan's dwell into samples, Hz.
@@ -77,25 +81,25 @@ RATE_HZ = 1000.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'calibrate', help='identify the kinematic parameters from an artifact session',
+    p = add_command(
+        sub, 'calibrate', _calibrate, plot=True,
+        help='identify the kinematic parameters from an artifact session',
         description='Nonlinear least squares of the planar joint offsets (a_i, b_i) and leg '
                     'zero offsets jointly with the artifact placements; datum by inner '
                     'constraints; writes a calibrated parameters file and its covariance.')
     p.add_argument('bag', nargs='?', type=Path, help='recorded session (MCAP file)')
-    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE',
-                   help='artifact description (default: config/artifacts/ball_plate_5x5_20mm)')
+    add_simulation_arguments(
+        p, artifact='artifact description (default: config/artifacts/ball_plate_5x5_20mm)')
     p.add_argument('--plan', type=Path, metavar='FILE',
                    help='the session plan (labels targets with placement/sphere); default: '
                         'the plan embedded in the bag\'s session configuration')
     p.add_argument('--simulate', action='store_true',
                    help='no bag: probe the artifact on the pure simulator (virtual machine '
                         'of --seed, 5 placements) and validate on a held-out artifact')
-    p.add_argument('--seed', type=int, default=0, help='virtual machine seed (--simulate)')
-    p.add_argument('--samples', type=int, default=100,
-                   help='interferometer samples averaged per probed sphere (--simulate)')
-    p.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
-                   help='interferometer noise per sample, m (--simulate; default 1e-9)')
+    add_simulation_arguments(
+        p, seed='virtual machine seed (--simulate)',
+        samples='interferometer samples averaged per probed sphere (--simulate)',
+        noise='interferometer noise per sample, m (--simulate; default 1e-9)')
     p.add_argument('--validation-artifact', type=Path, default=DEFAULT_VALIDATION,
                    metavar='FILE', help='held-out artifact measured before/after (--simulate)')
     p.add_argument('--out', type=Path, metavar='FILE.yaml',
@@ -106,16 +110,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='the plain least-squares fit with an inner-constraint datum instead of '
                         'the MAP fit with the tolerance prior (the default); its covariance '
                         'has zero variance along the three gauge directions')
-    add_config_arguments(p)
-    add_output_arguments(p)
-    p.set_defaults(func=_calibrate)
 
-    p = sub.add_parser(
-        'acceptance-test', help='virtual ISO 10360-2-style length test (E0 vs MPE)',
+    p = add_command(
+        sub, 'acceptance-test', _acceptance, plot=True,
+        help='virtual ISO 10360-2-style length test (E0 vs MPE)',
         description='5 test lengths x 7 positions (4 space diagonals + 3 axis-parallel lines '
                     'of the 100 mm envelope) x 3 repetitions on the seeded virtual machine; '
                     'E0 against MPE = A + L/K for the nominal geometry and for --config.')
-    p.add_argument('--seed', type=int, default=0, help='virtual machine seed')
+    add_simulation_arguments(p, seed='virtual machine seed')
     p.add_argument('--nominal-config', type=Path, metavar='FILE',
                    help='nominal configuration the virtual machine is drawn from (default: '
                         'recorded in the calibration\'s covariance file, else the preset)')
@@ -125,24 +127,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='MPE divisor K in the data-sheet form A + L/K, L in mm, um '
                         '(default 1000)')
     p.add_argument('--repetitions', type=int, default=3)
-    p.add_argument('--samples', type=int, default=100,
-                   help='interferometer samples averaged per probed point')
-    p.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
-                   help='interferometer noise per sample, m')
-    add_config_arguments(p)
-    add_output_arguments(p)
-    p.set_defaults(func=_acceptance)
+    add_simulation_arguments(p, samples='interferometer samples averaged per probed point',
+                             noise='interferometer noise per sample, m')
 
-    p = sub.add_parser(
-        'calibration-plan', help='write a session plan probing an artifact in 5 placements',
+    p = add_command(
+        sub, 'calibration-plan', _plan, config=False, output=False,
+        help='write a session plan probing an artifact in 5 placements',
         description='Targets = sphere centres of the artifact in 5 placements of the seeded '
                     'virtual set-up (physical positions: placement errors and the artifact\'s '
                     'calibration errors included; unknown to cmm calibrate).')
-    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE')
-    p.add_argument('--seed', type=int, default=0, help='seed of the virtual set-up')
+    add_simulation_arguments(p, artifact='', seed='seed of the virtual set-up')
     p.add_argument('--dwell', type=float, default=0.3, help='dwell per sphere, s')
     p.add_argument('--out', type=Path, required=True, metavar='PLAN.yaml')
-    p.set_defaults(func=_plan)
 
 
 # ------------------------------------------------------------------ bag input

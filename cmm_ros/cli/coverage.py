@@ -11,7 +11,6 @@ Core: :mod:`cmm_ros.core.coverage`.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,16 +24,14 @@ from ..core.coverage import (
     envelope_points,
 )
 from ..core.errormodel import KinematicsModel
-from ._common import CliError, add_config_arguments, config_from_args, emit
+from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit
 from ._common import table as make_table
-
-DEFAULT_ARTIFACT = Path(__file__).resolve().parents[2] / 'config' / 'artifacts' / \
-    'ball_plate_5x5_20mm.yaml'
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'coverage', help='fraction of true errors inside the published 95 %% region, before '
+    p = add_command(
+        sub, 'coverage', _coverage,
+        help='fraction of true errors inside the published 95 %% region, before '
                          'and after calibration',
         description='N machines drawn uniformly within the tolerances and M seeded ball-plate '
                     'calibrations; per point (centre, axis and corner points of the 100 mm '
@@ -47,20 +44,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument('--calibrations', type=int, default=20, metavar='M',
                    help='seeded calibrations for the coverage after calibration (default 20; '
                         '0 = skip)')
-    p.add_argument('--seed', type=int, default=0,
-                   help='seed of the N machines; the calibrations use seeds S .. S+M-1')
-    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE',
-                   help='calibration artifact (default: the 5x5 ball plate)')
+    add_simulation_arguments(
+        p, seed='seed of the N machines; the calibrations use seeds S .. S+M-1',
+        artifact='calibration artifact (default: the 5x5 ball plate)',
+        noise='interferometer noise per reading, m (default 1e-9)')
     p.add_argument('--no-prior', action='store_true',
                    help='calibrate without the tolerance prior (inner-constraint datum)')
-    p.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
-                   help='interferometer noise per reading, m (default 1e-9)')
     p.add_argument('--centre', type=float, nargs=3, default=(0.0, 0.0, 0.4),
                    metavar=('X', 'Y', 'Z'), help='envelope centre, m (default 0 0 0.4)')
     p.add_argument('--half', type=float, default=0.05, help='envelope half edge, m (0.05)')
-    p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
-    add_config_arguments(p)
-    p.set_defaults(func=_coverage)
 
 
 def _rows(res: CoverageResult) -> list[tuple[Any, ...]]:

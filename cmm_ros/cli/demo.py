@@ -22,20 +22,17 @@ from typing import Any
 import numpy as np
 
 from ..core.errormodel import K95_3D
-from ._common import CliError, add_config_arguments, config_from_args, emit
-
-DEFAULT_ARTIFACT = Path(__file__).resolve().parents[2] / 'config' / 'artifacts' / \
-    'ball_plate_5x5_20mm.yaml'
+from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'demo', help='session, ball-plate calibration session, calibrate, verification '
+    p = add_command(
+        sub, 'demo', _demo, json_help='machine-readable summary, SI units',
+        help='session, ball-plate calibration session, calibrate, verification '
                      'session on the same virtual machine; before/after table (make demo)',
         description='The main job with the loop closed: see the module docstring. '
                     'Default configuration: the live stack (config/cmm.yaml semantics).')
-    p.add_argument('--seed', type=int, default=0,
-                   help='virtual machine and noise seed (default 0)')
+    add_simulation_arguments(p, seed='virtual machine and noise seed (default 0)', artifact='')
     p.add_argument('--out', type=Path, default=Path('out/demo'), metavar='DIR',
                    help='recordings, calibrated.yaml and plots (default out/demo)')
     p.add_argument('--dwell', type=float, default=0.3,
@@ -44,10 +41,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='dwell per sphere of the calibration session, s (default 0.05)')
     p.add_argument('--cal-speed', type=float, default=0.25,
                    help='platform speed of the calibration session, m/s (default 0.25)')
-    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE')
-    p.add_argument('--json', action='store_true', help='machine-readable summary, SI units')
-    add_config_arguments(p)
-    p.set_defaults(func=_demo)
 
 
 def _verification_plan(dwell: float) -> list[Any]:

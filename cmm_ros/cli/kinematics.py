@@ -7,27 +7,15 @@ import argparse
 import numpy as np
 
 from ..core.kinematics import forward, inverse
-from ._common import (
-    add_config_arguments,
-    add_output_arguments,
-    config_from_args,
-    emit,
-    point_argument,
-)
+from ._common import add_command, config_from_args, emit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser('ik', help='leg lengths for a probe position (inverse kinematics)')
-    point_argument(p)
-    add_config_arguments(p)
-    add_output_arguments(p, plot=False)
-    p.set_defaults(func=_ik)
-    p = sub.add_parser('fk', help='probe position from leg lengths (forward kinematics)')
+    add_command(sub, 'ik', _ik, point=True,
+                help='leg lengths for a probe position (inverse kinematics)')
+    p = add_command(sub, 'fk', _fk, help='probe position from leg lengths (forward kinematics)')
     p.add_argument('--legs', nargs=3, type=float, required=True, metavar=('L1', 'L2', 'L3'),
                    help='interferometer readings, m')
-    add_config_arguments(p)
-    add_output_arguments(p, plot=False)
-    p.set_defaults(func=_fk)
 
 
 def _ik(args: argparse.Namespace) -> int:

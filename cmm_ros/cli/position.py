@@ -40,15 +40,12 @@ from ..core.calibration import (
 from ..core.config import CmmConfig, ConfigError, load_config
 from ..core.decision import decide, overall
 from ..core.geometry import Geometry
-from ._common import CliError, add_config_arguments, config_from_args, emit, table
-
-DEFAULT_ARTIFACT = Path(__file__).resolve().parents[2] / 'config' / 'artifacts' / \
-    'ball_plate_5x5_20mm.yaml'
+from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'position-test',
+    p = add_command(
+        sub, 'position-test', _run, plot='sorted |e| against MPE and the undecided zone',
         help='virtual position test over the envelope before/after calibration, ISO 14253-1 '
              'decision rules',
         description='True vs measured points on a grid over the work envelope of the seeded '
@@ -58,22 +55,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                     'give the nominal configuration the virtual machine is drawn from (as for '
                     'cmm calibrate --simulate); a calibrated file goes to --calibrated. Exit '
                     'status 0 only if the judged model passes.')
-    add_config_arguments(p)
-    p.add_argument('--seed', type=int, default=0, help='virtual machine seed (as cmm calibrate)')
+    add_simulation_arguments(p, seed='virtual machine seed (as cmm calibrate)')
     p.add_argument('--calibrated', type=Path, metavar='FILE.yaml',
                    help='calibrated parameters file to judge (default: calibrate in-process)')
     p.add_argument('--no-calibration', action='store_true',
                    help='only the nominal model (before calibration)')
-    p.add_argument('--artifact', type=Path, default=DEFAULT_ARTIFACT, metavar='FILE',
-                   help='calibration artifact of the in-process calibration')
+    add_simulation_arguments(p, artifact='calibration artifact of the in-process calibration')
     p.add_argument('--grid', type=int, default=5, help='points per axis (default 5: 125)')
     p.add_argument('--side', type=float, default=0.100, help='envelope side, m (0.1)')
     p.add_argument('--centre', nargs=3, type=float, default=(0.0, 0.0, 0.400),
                    metavar=('X', 'Y', 'Z'), help='envelope centre, m')
     p.add_argument('--repetitions', type=int, default=3)
-    p.add_argument('--samples', type=int, default=100, help='readings averaged per point')
-    p.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
-                   help='interferometer noise per reading, m')
+    add_simulation_arguments(p, samples='readings averaged per point',
+                             noise='interferometer noise per reading, m')
     p.add_argument('--mpe', type=float, default=DEFAULT_MPE_POSITION * 1e6, metavar='UM',
                    help='MPE of the 3-D position error, um (default 1.0)')
     p.add_argument('--reference-u', type=float, default=0.0, metavar='UM',
@@ -83,10 +77,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='standard uncertainty of the E0 reference lengths, um (default 0)')
     p.add_argument('--test-k', type=float, default=2.0, metavar='K',
                    help='coverage factor of the test\'s expanded uncertainty (default 2)')
-    p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
-    p.add_argument('--plot', type=Path, metavar='FILE.png',
-                   help='sorted |e| against MPE and the undecided zone')
-    p.set_defaults(func=_run)
 
 
 def _calibrate_in_process(cfg: CmmConfig, true: Geometry, args: argparse.Namespace

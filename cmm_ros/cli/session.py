@@ -7,20 +7,27 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ._common import CliError, add_config_arguments, config_from_args, emit
+from ._common import (
+    CliError,
+    add_command,
+    add_output_arguments,
+    add_simulation_arguments,
+    config_from_args,
+    emit,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'session', help='run the stack in one process on a scripted scan (the main job)',
+    p = add_command(
+        sub, 'session', _session, output=False,
+        help='run the stack in one process on a scripted scan (the main job)',
         description='Interferometer, kinematics and workspace guard nodes on one executor in '
                     'an isolated context; a scan of the 100 mm work envelope (or --plan FILE) '
                     'with targets the guard must refuse; a summary and a plot.')
     p.add_argument('--plan', type=Path, metavar='FILE',
                    help='YAML list of targets: {point: [x, y, z] (m), dwell: s, name, expect}')
-    p.add_argument('--seed', type=int, default=0,
-                   help='simulator seed (interferometer noise; the machine too unless '
-                        '--machine-seed is given)')
+    add_simulation_arguments(p, seed='simulator seed (interferometer noise; the machine too '
+                                      'unless --machine-seed is given)')
     p.add_argument('--machine-seed', type=int, metavar='S',
                    help='the virtual machine: draw_true_geometry(nominal, tolerances, '
                         'default_rng(S)), exactly as interferometer_node and cmm calibrate '
@@ -50,9 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='MCAP output (default bags/session-<time>.mcap when the recorder '
                         'is available)')
     p.add_argument('--no-record', action='store_true', help='do not record')
-    p.add_argument('--json', action='store_true', help='machine-readable summary, SI units')
-    add_config_arguments(p)
-    p.set_defaults(func=_session)
+    add_output_arguments(p, plot=False, json_help='machine-readable summary, SI units')
 
 
 def _session(args: argparse.Namespace) -> int:

@@ -30,14 +30,14 @@ from ..core.task import (
     sphere_task,
     task_uncertainty,
 )
-from ._common import CliError, add_config_arguments, config_from_args, emit, table
+from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit, table
 
 TASKS = ('distance', 'sphere', 'plane')
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'task-uncertainty',
+    p = add_command(
+        sub, 'task-uncertainty', _run,
         help='uncertainty of a distance, a fitted sphere and a fitted plane (systematic + '
              'random), checked by Monte Carlo over simulated machines',
         description='Task-specific uncertainty the virtual-CMM way (ISO 15530-4 style): the '
@@ -45,7 +45,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                     'correlations between points, the random part from the interferometer '
                     'noise; Monte Carlo over simulated machines as the check.')
     p.add_argument('task', nargs='?', choices=TASKS + ('all',), default='all')
-    add_config_arguments(p)
     g = p.add_argument_group('parameter covariance (default: the configuration\'s)')
     g.add_argument('--covariance', type=Path, metavar='FILE',
                    help='full 15x15 parameter covariance, canonical order, SI (.npy or CSV)')
@@ -68,21 +67,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='side of the probed square, m (default 0.05)')
     t.add_argument('--plane-grid', type=int, default=5, metavar='G', help='G x G points')
     r = p.add_argument_group('random part and Monte Carlo')
-    r.add_argument('--noise', type=float, default=1e-9, metavar='SIGMA',
-                   help='interferometer noise per reading, m (default 1e-9, the simulator\'s)')
-    r.add_argument('--samples', type=int, default=100,
-                   help='readings averaged per probed point (default 100)')
+    add_simulation_arguments(
+        r, noise='interferometer noise per reading, m (default 1e-9, the simulator\'s)',
+        samples='readings averaged per probed point (default 100)', seed='')
     r.add_argument('--repetitions', type=int, default=1,
                    help='also state u of the mean of R executions on one machine')
     r.add_argument('--machines', type=int, default=20000,
                    help='simulated machines (default 20000; 0 = no Monte Carlo)')
-    r.add_argument('--seed', type=int, default=0)
     r.add_argument('--distribution', choices=('normal', 'uniform'),
                    help='machines\' parameter deviations: multivariate normal (any '
                         'covariance) or uniform with the same sigmas (diagonal only); '
                         'default: uniform for the rectangular convention, else normal')
-    p.add_argument('--json', action='store_true', help='machine-readable output, SI units')
-    p.set_defaults(func=_run)
 
 
 def _load_matrix(path: Path) -> np.ndarray:

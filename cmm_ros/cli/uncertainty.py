@@ -23,28 +23,16 @@ from ..core import gum
 from ..core.config import CmmConfig
 from ..core.gum_inputs import load_correlation
 from ..core.kinematics import inverse
-from ._common import (
-    CliError,
-    add_config_arguments,
-    add_output_arguments,
-    config_from_args,
-    emit,
-    point_argument,
-    progress,
-    table,
-)
+from ._common import CliError, add_command, config_from_args, emit, progress, table
 
 _DEFAULT_POINT = (0.0, 0.0, 0.35)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        'uncertainty',
+    p = add_command(
+        sub, 'uncertainty', _run, point=_DEFAULT_POINT, plot=True,
         help='GUM evaluation: adaptive Monte Carlo, coverage, validation (JCGM 100/101/102)',
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    point_argument(p, required=False, default=_DEFAULT_POINT)
-    add_config_arguments(p)
-    add_output_arguments(p, plot=True)
     g = p.add_argument_group('GUM options')
     g.add_argument('--ndig', type=int, default=2,
                    help='significant digits of u(y) for the tolerance delta (default 2)')
@@ -82,7 +70,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="reproduce the source's Table 1 ratio sigma_MC / sigma_analytic = 0.866")
     m.add_argument('--trials', type=int, default=50_000,
                    help='fixed trial count of --explain-table1 (the source: 50000)')
-    p.set_defaults(func=_run)
 
 
 def _config(args: argparse.Namespace) -> CmmConfig:
