@@ -26,19 +26,21 @@ from ..core.errormodel import KinematicsModel, output_covariance
 from ..core.geometry import Geometry
 from ..core.kinematics import forward, inverse
 from ..core.montecarlo import run_monte_carlo
-from . import median_time
+from . import NumberOption, median_time
 
 SUITE_NAME = 'core'
+#: --samples (batch size), --trials (Monte Carlo), --baseline (per-sample loop size).
+OPTIONS = (NumberOption('--samples', int, 1_000_000, 2,
+                        help='batch size for kinematics / covariance'),
+           NumberOption('--trials', int, 1_000_000, 2, help='Monte Carlo trials'),
+           NumberOption('--baseline', int, 2000, 2,
+                        help='samples timed for the per-sample baseline'))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group('core suite')
-    g.add_argument('--samples', type=int, default=1_000_000,
-                   help='batch size for kinematics / covariance (default 1e6)')
-    g.add_argument('--trials', type=int, default=1_000_000,
-                   help='Monte Carlo trials (default 1e6)')
-    g.add_argument('--baseline', type=int, default=2000,
-                   help='samples timed for the per-sample baseline (default 2000)')
+    for option in OPTIONS:
+        option.add(g)
 
 
 def _baseline_fk(legs: np.ndarray, geometry: Geometry) -> np.ndarray:
@@ -111,14 +113,9 @@ def _baseline_mc(point: np.ndarray, cfg: CmmConfig, trials: int, seed: int) -> n
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the suite, print one line per figure, return the figures (SI: samples/s)."""
-    n = int(getattr(args, 'samples', 1_000_000))
-    trials = int(getattr(args, 'trials', 1_000_000))
-    nb = int(getattr(args, 'baseline', 2000))
+    n, trials, nb = (option.value(args) for option in OPTIONS)
     repeats = int(getattr(args, 'repeats', 5))
     quiet = bool(getattr(args, 'json', False))
-    for name, v in (('--samples', n), ('--trials', trials), ('--baseline', nb)):
-        if v < 2:
-            raise ValueError(f'{name} must be >= 2, got {v}')
     cfg = CmmConfig()
     g = cfg.geometry
     lam = cfg.parameter_covariance

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from . import NumberOption
 from ._ros import (
     Proc,
     exe,
@@ -41,14 +42,17 @@ SUITE_NAME = 'batch'
 TOPICS = ('/joint_states_block', '/probe/points_block')
 
 
+RATE = NumberOption('--batch-rate', float, 1e6, 1.0, 1e7, unit='Hz', help='leg sample rate, Hz')
+DURATION = NumberOption('--batch-duration', float, 3.0, 0.1, 30.0, unit='s',
+                        help='seconds the driver publishes per run')
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group('batch suite')
-    g.add_argument('--batch-rate', type=float, default=1e6,
-                   help='leg sample rate, Hz (default 1e6)')
+    RATE.add(g)
     g.add_argument('--block-sizes', default='1000,10000',
                    help='samples per block, comma separated (default 1000,10000)')
-    g.add_argument('--batch-duration', type=float, default=3.0,
-                   help='seconds the driver publishes per run (default 3; at most 30)')
+    DURATION.add(g)
     g.add_argument('--batch-where', default='inprocess,multiprocess',
                    help='inprocess and/or multiprocess (default both)')
     g.add_argument('--batch-compression', default='lz4',
@@ -219,9 +223,9 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    rate = float(getattr(args, 'batch_rate', 1e6))
+    rate = RATE.value(args)
     sizes = [int(v) for v in str(getattr(args, 'block_sizes', '1000,10000')).split(',') if v]
-    duration = float(getattr(args, 'batch_duration', 3.0))
+    duration = DURATION.value(args)
     wheres = [w for w in str(getattr(args, 'batch_where', 'inprocess,multiprocess')).split(',')
               if w]
     repeats = int(getattr(args, 'repeats', 3))
@@ -229,10 +233,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for c in comps:
         if c not in ('zstd', 'lz4', 'none'):
             raise ValueError(f'--batch-compression: unknown {c!r} (zstd, lz4, none)')
-    if not 1.0 <= rate <= 1e7:
-        raise ValueError(f'--batch-rate must be in [1, 1e7] Hz, got {rate!r}')
-    if not 0.1 <= duration <= 30.0:
-        raise ValueError(f'--batch-duration must be in [0.1, 30] s, got {duration!r}')
     for w in wheres:
         if w not in ('inprocess', 'multiprocess'):
             raise ValueError(f'--batch-where: unknown {w!r} (inprocess, multiprocess)')

@@ -34,21 +34,25 @@ from typing import Any
 
 import numpy as np
 
+from . import NumberOption
 from ._ros import Proc, exe, machine_info, median, report_machine, spin_until
 
 SUITE_NAME = 'recording'
+#: Default of --rec-rates, Hz.
+RATES = '1000,5000,10000,20000'
+DURATION = NumberOption('--rec-duration', float, 2.0, 0.1, 30.0, unit='s',
+                        help='seconds of publishing per recorder run')
+SAMPLES = NumberOption('--rec-samples', int, 50000, 100, 2_000_000,
+                       help='samples in the bags for replay and offline reprocessing')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group('recording suite')
-    g.add_argument('--rec-rates', default='1000,5000,10000,20000',
+    g.add_argument('--rec-rates', default=RATES,
                    help='offered message rates for the recorder, Hz, comma separated '
                         '(default 1000,5000,10000,20000; each at most 100000)')
-    g.add_argument('--rec-duration', type=float, default=2.0,
-                   help='seconds of publishing per recorder run (default 2; at most 30)')
-    g.add_argument('--rec-samples', type=int, default=50000,
-                   help='samples in the bags for replay and offline reprocessing '
-                        '(default 50000; at most 2000000)')
+    DURATION.add(g)
+    SAMPLES.add(g)
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -278,17 +282,13 @@ def run_offline(bag: Path, block_bag: Path, n: int, n_block: int, repeats: int
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from ..bag.synthetic import write_synthetic_session
 
-    rates = [float(v) for v in str(getattr(args, 'rec_rates', '1000,5000')).split(',')
+    rates = [float(v) for v in str(getattr(args, 'rec_rates', RATES)).split(',')
              if v.strip()]
-    duration = float(getattr(args, 'rec_duration', 2.0))
-    n = int(getattr(args, 'rec_samples', 50000))
     repeats = int(getattr(args, 'repeats', 3))
     if not rates or any(not 1.0 <= r <= 100000.0 for r in rates):
         raise ValueError(f'--rec-rates must be rates in [1, 100000] Hz, got {rates!r}')
-    if not 0.1 <= duration <= 30.0:
-        raise ValueError(f'--rec-duration must be in [0.1, 30] s, got {duration!r}')
-    if not 100 <= n <= 2_000_000:
-        raise ValueError(f'--rec-samples must be in [100, 2000000], got {n!r}')
+    duration = DURATION.value(args)
+    n = SAMPLES.value(args)
     say = (lambda s: None) if getattr(args, 'json', False) else print
     info = report_machine(say)
     results: dict[str, Any] = {'suite': SUITE_NAME, 'machine': info, 'recorder': {},

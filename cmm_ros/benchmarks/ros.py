@@ -24,6 +24,7 @@ import argparse
 import time
 from typing import Any
 
+from . import NumberOption
 from ._ros import (
     EXECUTORS,
     Proc,
@@ -39,14 +40,15 @@ from ._ros import (
 from ._ros import median as _median
 
 SUITE_NAME = 'ros'
+DURATION = NumberOption('--duration', float, 2.0, 0.1, 30.0, unit='s',
+                        help='measured seconds per run')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group('ros suite')
     g.add_argument('--ros-rates', default='1000,10000',
                    help='offered sample rates, Hz, comma separated (default 1000,10000)')
-    g.add_argument('--duration', type=float, default=2.0,
-                   help='measured seconds per run (default 2; bounded to 30)')
+    DURATION.add(g)
     g.add_argument('--executors', default=','.join(EXECUTORS),
                    help=f'executors to compare (default {",".join(EXECUTORS)})')
     g.add_argument('--processes', action='store_true',
@@ -177,9 +179,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for r in rates:
         if not 1.0 <= r <= 10000.0:
             raise ValueError(f'--ros-rates: {r:g} Hz outside [1, 10000] (per-sample mode)')
-    duration = float(getattr(args, 'duration', 2.0))
-    if not 0.1 <= duration <= 30.0:
-        raise ValueError(f'--duration must be in [0.1, 30] s, got {duration!r}')
+    duration = DURATION.value(args)
     repeats = int(getattr(args, 'repeats', 3))
     quiet = bool(getattr(args, 'json', False))
     say = (lambda s: None) if quiet else print

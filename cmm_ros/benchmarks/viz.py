@@ -22,15 +22,15 @@ import numpy as np
 from ..core.config import CmmConfig
 from ..core.errormodel import output_covariance
 from ..core.viz import covariance_ellipsoid
-from . import median_time
+from . import NumberOption, median_time
 
 SUITE_NAME = 'viz'
+SAMPLES = NumberOption('--viz-samples', int, 3000, 100,
+                       help='probe/pose samples pushed through viz_node')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group('viz suite')
-    g.add_argument('--viz-samples', type=int, default=3000,
-                   help='probe/pose samples pushed through viz_node (default 3000)')
+    SAMPLES.add(parser.add_argument_group('viz suite'))
 
 
 def _core(repeats: int) -> dict[str, float]:
@@ -185,9 +185,7 @@ def _node(samples: int, repeats: int) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    samples = int(getattr(args, 'viz_samples', 3000))
-    if samples < 100:
-        raise ValueError(f'--viz-samples must be >= 100, got {samples}')
+    samples = SAMPLES.value(args)
     res = _core(args.repeats)
     print(f'covariance_ellipsoid: batch {res["ellipsoid_batch_us"]:.2f} us/sample, '
           f'per-sample call {res["ellipsoid_single_us"]:.1f} us '
