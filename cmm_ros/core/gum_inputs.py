@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy import special
 
-from .arrays import FloatArray
+from .arrays import FloatArray, as_float_array
 from .config import CmmConfig
 from .geometry import PARAMETER_NAMES, GeometryError
 from .montecarlo import sample_parameters
@@ -60,10 +60,7 @@ def validate_correlation(corr: Any, what: str = 'correlation matrix') -> FloatAr
     -------
     (15, 15) float array
     """
-    try:
-        r = np.array(corr, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InputModelError(f'{what} must be numeric') from exc
+    r = as_float_array(corr, what, InputModelError, show=False)
     if r.shape != (15, 15):
         raise InputModelError(f'{what} must be 15 x 15 (canonical parameter order), '
                               f'got shape {r.shape}')

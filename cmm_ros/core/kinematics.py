@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .arrays import BoolArray, FloatArray
+from .arrays import BoolArray, FloatArray, as_float_array
 from .geometry import Geometry
 
 __all__ = [
@@ -57,16 +57,13 @@ class InconsistentLengthsError(KinematicsError):
 
 
 def _as_batch(value: Any, what: str, unit: str) -> tuple[FloatArray, bool]:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise KinematicsError(f'{what} must be numeric, got {value!r}') from exc
+    arr = as_float_array(value, what, KinematicsError)
     single = arr.ndim == 1
     if single:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise KinematicsError(f'{what} must have shape (3,) or (N, 3) in {unit}, got {arr.shape}')
-    _reject_rows(arr, ~np.isfinite(arr).all(axis=1), f'{what} must be finite')
+    _reject_rows(arr, np.asarray(~np.isfinite(arr).all(axis=1)), f'{what} must be finite')
     return arr, single
 
 
