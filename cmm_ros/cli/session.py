@@ -7,19 +7,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ._common import (
-    CliError,
-    add_command,
-    add_output_arguments,
-    add_simulation_arguments,
-    config_from_args,
-    emit,
-)
+from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
-        sub, 'session', _session, output=False,
+        sub, 'session', _session, json_help='machine-readable summary, SI units',
         help='run the stack in one process on a scripted scan (the main job)',
         description='Interferometer, kinematics and workspace guard nodes on one executor in '
                     'an isolated context; a scan of the 100 mm work envelope (or --plan FILE) '
@@ -57,7 +50,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='MCAP output (default bags/session-<time>.mcap when the recorder '
                         'is available)')
     p.add_argument('--no-record', action='store_true', help='do not record')
-    add_output_arguments(p, plot=False, json_help='machine-readable summary, SI units')
 
 
 def _session(args: argparse.Namespace) -> int:
