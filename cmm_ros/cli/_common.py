@@ -75,8 +75,11 @@ def add_command(sub: argparse._SubParsersAction, name: str, func: Any, *,
     json_help : str
         With ``output``: the help of ``--json``.
     **parser_kw
-        ``help``, ``description``... of the sub-parser.
+        ``help``, ``description``... of the sub-parser; the description defaults to
+        ``func``'s docstring (one home for what the command does).
     """
+    if 'description' not in parser_kw and getattr(func, '__doc__', None):
+        parser_kw['description'] = ' '.join(func.__doc__.split())
     p = sub.add_parser(name, **parser_kw)
     if point is True:
         point_argument(p)

@@ -83,10 +83,7 @@ RATE_HZ = 1000.0
 def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub, 'calibrate', _calibrate, plot=True,
-        help='identify the kinematic parameters from an artifact session',
-        description='Nonlinear least squares of the planar joint offsets (a_i, b_i) and leg '
-                    'zero offsets jointly with the artifact placements; datum by inner '
-                    'constraints; writes a calibrated parameters file and its covariance.')
+        help='identify the kinematic parameters from an artifact session')
     p.add_argument('bag', nargs='?', type=Path, help='recorded session (MCAP file)')
     add_simulation_arguments(
         p, artifact='artifact description (default: config/artifacts/ball_plate_5x5_20mm)')
@@ -113,10 +110,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = add_command(
         sub, 'acceptance-test', _acceptance, plot=True,
-        help='virtual ISO 10360-2-style length test (E0 vs MPE)',
-        description='5 test lengths x 7 positions (4 space diagonals + 3 axis-parallel lines '
-                    'of the 100 mm envelope) x 3 repetitions on the seeded virtual machine; '
-                    'E0 against MPE = A + L/K for the nominal geometry and for --config.')
+        help='virtual ISO 10360-2-style length test (E0 vs MPE)')
     add_simulation_arguments(p, seed='virtual machine seed')
     p.add_argument('--nominal-config', type=Path, metavar='FILE',
                    help='nominal configuration the virtual machine is drawn from (default: '
@@ -132,10 +126,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = add_command(
         sub, 'calibration-plan', _plan, config=False, output=False,
-        help='write a session plan probing an artifact in 5 placements',
-        description='Targets = sphere centres of the artifact in 5 placements of the seeded '
-                    'virtual set-up (physical positions: placement errors and the artifact\'s '
-                    'calibration errors included; unknown to cmm calibrate).')
+        help='write a session plan probing an artifact in 5 placements')
     add_simulation_arguments(p, artifact='', seed='seed of the virtual set-up')
     p.add_argument('--dwell', type=float, default=0.3, help='dwell per sphere, s')
     p.add_argument('--out', type=Path, required=True, metavar='PLAN.yaml')
@@ -249,6 +240,10 @@ def _um(x: Any) -> Any:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
+    """Nonlinear least squares of the planar joint offsets (a_i, b_i) and leg zero offsets jointly
+    with the artifact placements; datum by inner constraints; writes a calibrated parameters
+    file and its covariance.
+    """
     cfg = config_from_args(args, live=True)
     art = _load_artifact(args.artifact)
     extra: dict[str, Any] = {}
@@ -419,6 +414,10 @@ def _calibration_covariance(args: argparse.Namespace) -> np.ndarray | None:
 
 
 def _acceptance(args: argparse.Namespace) -> int:
+    """5 test lengths x 7 positions (4 space diagonals + 3 axis-parallel lines of the 100 mm
+    envelope) x 3 repetitions on the seeded virtual machine; E0 against MPE = A + L/K for the
+    nominal geometry and for --config.
+    """
     cfg = config_from_args(args)
     if args.repetitions < 1 or args.samples < 1:
         raise CliError('--repetitions and --samples must be >= 1')
@@ -504,6 +503,10 @@ def _plot_acceptance(results: list[tuple[str, LengthTestResult]], predicted: Any
 
 
 def _plan(args: argparse.Namespace) -> int:
+    """Targets = sphere centres of the artifact in 5 placements of the seeded virtual set-up
+    (physical positions: placement errors and the artifact's calibration errors included;
+    unknown to cmm calibrate).
+    """
     art = _load_artifact(args.artifact)
     if not (math.isfinite(args.dwell) and args.dwell > 0):
         raise CliError(f'--dwell must be > 0 s, got {args.dwell}')

@@ -32,13 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub, 'coverage', _coverage,
         help='fraction of true errors inside the published 95 %% region, before '
-                         'and after calibration',
-        description='N machines drawn uniformly within the tolerances and M seeded ball-plate '
-                    'calibrations; per point (centre, axis and corner points of the 100 mm '
-                    'envelope) and pooled fractions of true errors inside the 3-D 95 %% '
-                    'ellipsoid (k_p = 2.7955) of the published covariance, with '
-                    'Clopper-Pearson 95 %% intervals. Default configuration: the live '
-                    "stack's (design preset, rectangular convention).")
+                         'and after calibration')
     p.add_argument('--machines', type=int, default=1000, metavar='N',
                    help='machines for the uncalibrated coverage (default 1000)')
     p.add_argument('--calibrations', type=int, default=20, metavar='M',
@@ -72,6 +66,12 @@ def _pooled(label: str, res: CoverageResult) -> str:
 
 
 def _coverage(args: argparse.Namespace) -> int:
+    """N machines drawn uniformly within the tolerances and M seeded ball-plate calibrations; per
+    point (centre, axis and corner points of the 100 mm envelope) and pooled fractions of true
+    errors inside the 3-D 95 % ellipsoid (k_p = 2.7955) of the published covariance, with
+    Clopper-Pearson 95 % intervals. Default configuration: the live stack's (design preset,
+    rectangular convention).
+    """
     cfg = config_from_args(args, live=True)
     if args.machines < 1:
         raise CliError(f'--machines must be >= 1, got {args.machines}')

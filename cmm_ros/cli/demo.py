@@ -29,9 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub, 'demo', _demo, json_help='machine-readable summary, SI units',
         help='session, ball-plate calibration session, calibrate, verification '
-                     'session on the same virtual machine; before/after table (make demo)',
-        description='The main job with the loop closed: see the module docstring. '
-                    'Default configuration: the live stack (config/cmm.yaml semantics).')
+                     'session on the same virtual machine; before/after table (make demo)')
     add_simulation_arguments(p, seed='virtual machine and noise seed (default 0)', artifact='')
     p.add_argument('--out', type=Path, default=Path('out/demo'), metavar='DIR',
                    help='recordings, calibrated.yaml and plots (default out/demo)')
@@ -175,6 +173,9 @@ def _comparison_lines(before: Any, after: Any, cfg: Any, cal_cfg: Any, seed: int
 
 
 def _demo(args: argparse.Namespace) -> int:
+    """The main job with the loop closed: see the module docstring. Default configuration: the live
+    stack (config/cmm.yaml semantics).
+    """
     from ..core.artifact import ArtifactError, load_artifact
     from ..core.calibration import virtual_machine
     from ..session import default_plan, plot_session, run_session, summary_text

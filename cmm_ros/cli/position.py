@@ -47,14 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub, 'position-test', _run, plot='sorted |e| against MPE and the undecided zone',
         help='virtual position test over the envelope before/after calibration, ISO 14253-1 '
-             'decision rules',
-        description='True vs measured points on a grid over the work envelope of the seeded '
-                    'virtual machine, before and after calibration; each 3-D error is judged '
-                    'against MPE with the test\'s expanded uncertainty U: pass if <= MPE - U, '
-                    'fail if > MPE + U, otherwise undecided (ISO 14253-1). --config/--preset '
-                    'give the nominal configuration the virtual machine is drawn from (as for '
-                    'cmm calibrate --simulate); a calibrated file goes to --calibrated. Exit '
-                    'status 0 only if the judged model passes.')
+             'decision rules')
     add_simulation_arguments(p, seed='virtual machine seed (as cmm calibrate)')
     p.add_argument('--calibrated', type=Path, metavar='FILE.yaml',
                    help='calibrated parameters file to judge (default: calibrate in-process)')
@@ -115,6 +108,13 @@ def _models(cfg: CmmConfig, true: Geometry, args: argparse.Namespace
 
 
 def _run(args: argparse.Namespace) -> int:
+    """True vs measured points on a grid over the work envelope of the seeded virtual machine,
+    before and after calibration; each 3-D error is judged against MPE with the test's expanded
+    uncertainty U: pass if <= MPE - U, fail if > MPE + U, otherwise undecided (ISO 14253-1).
+    --config/--preset give the nominal configuration the virtual machine is drawn from (as for
+    cmm calibrate --simulate); a calibrated file goes to --calibrated. Exit status 0 only if the
+    judged model passes.
+    """
     cfg = config_from_args(args, live=True)
     if args.calibrated is not None and args.no_calibration:
         raise CliError('give --calibrated or --no-calibration, not both')

@@ -13,10 +13,7 @@ from ._common import CliError, add_command, add_simulation_arguments, config_fro
 def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub, 'session', _session, json_help='machine-readable summary, SI units',
-        help='run the stack in one process on a scripted scan (the main job)',
-        description='Interferometer, kinematics and workspace guard nodes on one executor in '
-                    'an isolated context; a scan of the 100 mm work envelope (or --plan FILE) '
-                    'with targets the guard must refuse; a summary and a plot.')
+        help='run the stack in one process on a scripted scan (the main job)')
     p.add_argument('--plan', type=Path, metavar='FILE',
                    help='YAML list of targets: {point: [x, y, z] (m), dwell: s, name, expect}')
     add_simulation_arguments(p, seed='simulator seed (interferometer noise; the machine too '
@@ -53,6 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _session(args: argparse.Namespace) -> int:
+    """Interferometer, kinematics and workspace guard nodes on one executor in an isolated context;
+    a scan of the 100 mm work envelope (or --plan FILE) with targets the guard must refuse; a
+    summary and a plot.
+    """
     from ..session import default_plan, load_plan, plot_session, run_session, summary_text
 
     if not (0.0 < args.dwell <= 60.0):

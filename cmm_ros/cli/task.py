@@ -39,11 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub, 'task-uncertainty', _run,
         help='uncertainty of a distance, a fitted sphere and a fitted plane (systematic + '
-             'random), checked by Monte Carlo over simulated machines',
-        description='Task-specific uncertainty the virtual-CMM way (ISO 15530-4 style): the '
-                    'systematic (geometric) part from the parameter covariance with its '
-                    'correlations between points, the random part from the interferometer '
-                    'noise; Monte Carlo over simulated machines as the check.')
+             'random), checked by Monte Carlo over simulated machines')
     p.add_argument('task', nargs='?', choices=TASKS + ('all',), default='all')
     g = p.add_argument_group('parameter covariance (default: the configuration\'s)')
     g.add_argument('--covariance', type=Path, metavar='FILE',
@@ -199,6 +195,10 @@ def _text(tu: TaskUncertainty, sim: TaskSimulation | None, reps: int) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    """Task-specific uncertainty the virtual-CMM way (ISO 15530-4 style): the systematic
+    (geometric) part from the parameter covariance with its correlations between points, the
+    random part from the interferometer noise; Monte Carlo over simulated machines as the check.
+    """
     cfg = config_from_args(args)
     if args.samples < 1 or args.repetitions < 1:
         raise CliError('--samples and --repetitions must be >= 1')
