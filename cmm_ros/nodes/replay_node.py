@@ -228,42 +228,8 @@ class BagReplay(Node):
         self.info = bag_info(self.path, recover=self.recover, verify=True, limits=limits)
         wanted = None if topics is None else {t if t.startswith('/') else '/' + t
                                               for t in topics}
-        if wanted is not None:
-            missing = wanted - set(self.info.topics)
-            if missing:
-                raise ValueError(f'{self.path} has no topic(s) {sorted(missing)}; it has '
-                                 f'{sorted(self.info.topics)}')
-            asked = sorted(t for t in wanted if is_command_topic(t))
-            if asked and not include_commands:
-                raise ValueError(f'{", ".join(asked)}: command topic(s) move the machine; '
-                                 'add --include-commands to replay them (or remap them)')
-        candidates = sorted(wanted if wanted is not None else self.info.topics)
-        self.skipped_commands = [t for t in candidates
-                                 if is_command_topic(t) and not include_commands]
-        self.topics = [t for t in candidates if t not in self.skipped_commands]
-        remap = remap or {}
-        self._pubs: dict[str, Any] = {}
-        self.qos: dict[str, QoSProfile] = {}
-        #: Topics left out because their message package is not installed: only the
-        #: stack's own /tf_static (tf2_msgs/msg/TFMessage: no tf2_msgs wheel on PyPI, the
-        #: recorder writes it itself), and only when no topic list was given. Any other
-        #: type that is not installed is refused (never imported).
-        self.skipped_types: dict[str, str] = {}
-        classes: dict[str, Any] = {}
-        for t in list(self.topics):
-            ti = self.info.topics[t]
-            try:
-                classes[t] = trusted_message_class(ti)
-            except UntrustedBag:
-                if wanted is not None or ti.type != TF_TYPE or _installed(TF_TYPE):
-                    raise
-                self.skipped_types[t] = ti.type
-                self.topics.remove(t)
-                self.get_logger().warning(f'not replaying {t}: {ti.type} is not installed')
-        for t in self.topics:
-            ti = self.info.topics[t]
-            self.qos[t] = replay_profile(ti.offered_qos_profiles)
-            self._pubs[t] = self.create_publisher(classes[t], remap.get(t, t), self.qos[t])
+        self._select_topics(wanted, include_commands)
+        self._create_publishers(wanted, remap or {})
         self.wait_for_subscribers = wait_for_subscribers
         self.wait_timeout = float(wait_timeout)
         self.max_gap_ns = int(round(max_gap * 1e9))
@@ -293,6 +259,51 @@ class BagReplay(Node):
         self._thread: threading.Thread | None = None
         if autostart:
             self.play()
+
+    def _select_topics(self, wanted: set[str] | None, include_commands: bool) -> None:
+        """``topics`` and ``skipped_commands`` from the bag and the requested topics.
+
+        Raises ValueError for a requested topic the bag lacks, or a command topic asked
+        for without ``include_commands``.
+        """
+        if wanted is not None:
+            missing = wanted - set(self.info.topics)
+            if missing:
+                raise ValueError(f'{self.path} has no topic(s) {sorted(missing)}; it has '
+                                 f'{sorted(self.info.topics)}')
+            asked = sorted(t for t in wanted if is_command_topic(t))
+            if asked and not include_commands:
+                raise ValueError(f'{", ".join(asked)}: command topic(s) move the machine; '
+                                 'add --include-commands to replay them (or remap them)')
+        candidates = sorted(wanted if wanted is not None else self.info.topics)
+        self.skipped_commands = [t for t in candidates
+                                 if is_command_topic(t) and not include_commands]
+        self.topics = [t for t in candidates if t not in self.skipped_commands]
+
+    def _create_publishers(self, wanted: set[str] | None, remap: dict[str, str]) -> None:
+        """One publisher per replayed topic, with the recorded QoS; trusted types only."""
+        self._pubs: dict[str, Any] = {}
+        self.qos: dict[str, QoSProfile] = {}
+        #: Topics left out because their message package is not installed: only the
+        #: stack's own /tf_static (tf2_msgs/msg/TFMessage: no tf2_msgs wheel on PyPI, the
+        #: recorder writes it itself), and only when no topic list was given. Any other
+        #: type that is not installed is refused (never imported).
+        self.skipped_types: dict[str, str] = {}
+        classes: dict[str, Any] = {}
+        for t in list(self.topics):
+            ti = self.info.topics[t]
+            try:
+                classes[t] = trusted_message_class(ti)
+            except UntrustedBag:
+                if wanted is not None or ti.type != TF_TYPE or _installed(TF_TYPE):
+                    raise
+                self.skipped_types[t] = ti.type
+                self.topics.remove(t)
+                self.get_logger().warning(f'not replaying {t}: {ti.type} is not installed')
+        for t in self.topics:
+            ti = self.info.topics[t]
+            self.qos[t] = replay_profile(ti.offered_qos_profiles)
+            self._pubs[t] = self.create_publisher(classes[t], remap.get(t, t), self.qos[t])
 
     def play(self) -> None:
         """Start the playback thread (no-op if already playing)."""
