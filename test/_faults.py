@@ -1,10 +1,15 @@
-"""Shared helpers of the fault, bad-input, restart, soak and netns tests (issue 5).
+"""Shared helpers of the node, fault, bad-input, restart, loss, soak and netns tests.
 
-The in-process probe is ``test_nodes_inprocess.Harness``; the executables'
-start/stop, the recorder's 1 kHz publisher and the stream counter come from
-``test_nodes_multiprocess`` and ``test_recorder``. What is here is what those do not
-have: long-running processes logging to files (a pipe would fill up and block them),
-a small multi-process stack, RSS and diagnostics readers and grid-stamp counting.
+In-process: :class:`Harness` (nodes and a probe on one executor; the ``harness``
+fixture of ``conftest`` makes and closes them), :class:`Inbox` and :func:`listen`
+(a probe subscription that collects and knows its matched writers). Executables:
+:class:`Proc` and :func:`node_proc` / :func:`recorder_proc` / :func:`driver_proc`
+(long-running processes logging to files: a pipe would fill up and block them),
+:func:`sigstopped` and :func:`pause` (a fault of a given length), the small
+multi-process :class:`Stack`; RSS and diagnostics readers and grid-stamp counting.
+Every wait is bounded and on a condition: matched endpoints
+(``Publisher.get_subscription_count``, ``Subscription.get_publisher_count``) or an
+answer, never a count of the graph.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +45,67 @@ def exe(name: str) -> str:
     """Path of a console script of the venv."""
     path = BIN / name
     return str(path) if path.exists() else name
+
+
+class Inbox(list):
+    """The messages a probe subscription received, in order; ``sub`` is the subscription
+    (``inbox.matched()``: at least one writer matched, so nothing it sends is lost)."""
+
+    sub: Any
+
+    def matched(self, writers: int = 1) -> bool:
+        return bool(self.sub.get_publisher_count() >= writers)
+
+
+def listen(node: Any, msg_type: Any, topic: str, qos: Any = 100, raw: bool = False) -> Inbox:
+    """Subscribe ``node`` to ``topic``; the returned :class:`Inbox` fills as it spins."""
+    box = Inbox()
+    box.sub = node.create_subscription(msg_type, topic, box.append, qos, raw=raw)
+    return box
+
+
+def matched_publisher(node: Any, msg_type: Any, topic: str, qos: Any, spin: Any,
+                      readers: int = 1, timeout: float = 10.0) -> Any:
+    """A publisher of ``node``, returned once ``readers`` subscriptions are matched with it
+    (bounded): what it publishes from then on reaches them (RELIABLE)."""
+    pub = node.create_publisher(msg_type, topic, qos)
+    wait_for(lambda: pub.get_subscription_count() >= readers, timeout, spin,
+             f'{readers} matched reader(s) of {topic}')
+    return pub
+
+
+class Harness:
+    """Nodes under test and a probe node on one SingleThreadedExecutor in a test's Context.
+
+    Made and closed by the ``harness`` fixture (``conftest``): ``h = harness(node, ...)``.
+    """
+
+    def __init__(self, ctx: Any, *nodes: Any):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.probe = rclpy.create_node('probe_test', context=ctx)
+        self.nodes = [*nodes, self.probe]
+        for n in self.nodes:
+            self.ex.add_node(n)
+
+    def listen(self, msg_type: Any, topic: str, depth: Any = 1000, raw: bool = False) -> Inbox:
+        return listen(self.probe, msg_type, topic, depth, raw)
+
+    def publisher(self, msg_type: Any, topic: str, depth: Any = 10, readers: int = 1,
+                  timeout: float = 10.0) -> Any:
+        """A probe publisher, once ``readers`` subscriptions of the nodes matched it."""
+        return matched_publisher(self.probe, msg_type, topic, depth, self.spin, readers,
+                                 timeout)
+
+    def spin(self) -> None:
+        self.ex.spin_once(timeout_sec=0.01)
+
+    def close(self) -> None:
+        for n in self.nodes:
+            self.ex.remove_node(n)
+            n.destroy_node()
+        self.ex.shutdown()
 
 
 class Proc:
@@ -95,6 +162,32 @@ def recorder_proc(path: Path, log_dir: Path, topics: Iterable[str] | None = None
     if topics is not None:
         argv += ['--topics', *topics]
     return Proc(argv, log_dir / f'recorder_{path.stem}.log', env)
+
+
+def driver_proc(log_dir: Path, *ros_args: str, rate_hz: float = 1000.0,
+                readers: int = 1) -> Proc:
+    """interferometer_node on the nominal geometry at ``rate_hz``; its sample clock starts
+    only once ``readers`` subscriptions of joint_states are matched (wait_for_subscribers),
+    so the first sample reaches them all."""
+    return node_proc('interferometer_node', log_dir, '-p', f'rate_hz:={float(rate_hz)}',
+                     '-p', 'simulator.true_geometry:=nominal',
+                     '-p', f'wait_for_subscribers:={int(readers)}', *ros_args)
+
+
+@contextmanager
+def sigstopped(proc: Proc) -> Iterator[Proc]:
+    """``proc`` stopped (SIGSTOP) for the block, continued (SIGCONT) however it ends."""
+    proc.popen.send_signal(signal.SIGSTOP)
+    try:
+        yield proc
+    finally:
+        proc.popen.send_signal(signal.SIGCONT)   # a no-op once the process is reaped
+
+
+def pause(seconds: float, spin: Any) -> None:
+    """Spin for ``seconds`` (steady clock): the length of a fault, never a wait for an event."""
+    end = time.monotonic() + seconds
+    wait_for(lambda: time.monotonic() >= end, seconds + 5.0, spin, f'{seconds} s pause')
 
 
 def rss_kib(pid: int) -> int:

@@ -62,5 +62,20 @@ def probe(ros_context: object) -> Iterator[tuple[object, Callable[[], None]]]:
 
 
 @pytest.fixture
+def harness(ros_context: object) -> Iterator[Callable[..., object]]:
+    """``harness(*nodes)``: the nodes and a probe on one executor (``_faults.Harness``),
+    all closed after the test."""
+    from _faults import Harness
+    made: list[Harness] = []
+
+    def make(*nodes: object) -> Harness:
+        made.append(Harness(ros_context, *nodes))
+        return made[-1]
+    yield make
+    for h in made:
+        h.close()
+
+
+@pytest.fixture
 def repo() -> Path:
     return REPO

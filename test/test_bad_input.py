@@ -15,7 +15,17 @@ import time
 
 import numpy as np
 import pytest
-from _faults import diag_values, exe, node_proc, ros_env, stamp_ns, statuses
+from _faults import (
+    Harness,
+    diag_values,
+    exe,
+    listen,
+    matched_publisher,
+    node_proc,
+    ros_env,
+    stamp_ns,
+    statuses,
+)
 from conftest import CONFIG, wait_for
 
 rclpy = pytest.importorskip('rclpy')
@@ -24,7 +34,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PointStamped  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from test_nodes_inprocess import Harness  # noqa: E402
 
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.geometry import preset  # noqa: E402
@@ -40,12 +49,12 @@ GOOD_LEGS = inverse(GOOD_POINT, CmmConfig().geometry)
 
 
 class _Rig:
-    """One node + probe on an executor, shared by the parametrised cases of a module."""
+    """One node + probe on an executor (a :class:`Harness`), shared by the parametrised
+    cases of a module; the probe listens to /diagnostics."""
 
-    def __init__(self, ctx, node):
-        self.node = node
-        self.h = Harness(ctx, node)
-        self.diags = self.h.listen(DiagnosticArray, '/diagnostics', 100)
+    def __init__(self, h: Harness, node):
+        self.node, self.h = node, h
+        self.diags = h.listen(DiagnosticArray, '/diagnostics', 100)
 
     def spin(self) -> None:
         self.h.spin()
@@ -71,15 +80,21 @@ def module_context():
     rclpy.try_shutdown(context=ctx)
 
 
+def _kinematics_rig(make, ctx, *overrides: Parameter) -> _Rig:
+    """A kinematics node; the probe listens to probe/point (``rig.points``) and publishes
+    joint_states (``rig.pub``, returned once the node's subscription is matched)."""
+    node = KinematicsNode(context=ctx, parameter_overrides=list(overrides))
+    rig = _Rig(make(node), node)
+    rig.points = rig.h.listen(PointStamped, 'probe/point')
+    rig.pub = rig.h.publisher(JointState, 'joint_states', 1000)
+    return rig
+
+
 @pytest.fixture(scope='module')
 def kin(module_context):
     # l_min lowered so that equal legs of 0.2 m are in range but have no real solution
-    node = KinematicsNode(context=module_context,
-                          parameter_overrides=[Parameter('geometry.l_min', value=0.1)])
-    rig = _Rig(module_context, node)
-    rig.points = rig.h.listen(PointStamped, 'probe/point')
-    rig.pub = rig.h.probe.create_publisher(JointState, 'joint_states', 1000)
-    wait_for(lambda: rig.pub.get_subscription_count() > 0, 10.0, rig.spin, 'discovery')
+    rig = _kinematics_rig(lambda node: Harness(module_context, node), module_context,
+                          Parameter('geometry.l_min', value=0.1))
     rig.clock = [time.time_ns()]
     yield rig
     rig.h.close()
@@ -172,44 +187,29 @@ def test_tolerated_variants_are_measured(kin, case, names, positions, velocity) 
     assert stamp_ns(p) == stamp
 
 
-def test_stale_sample_is_refused(ros_context) -> None:
+def test_stale_sample_is_refused(ros_context, harness) -> None:
     # the check is off by default (bag replays without /clock); a live machine turns it on
-    node = KinematicsNode(context=ros_context,
-                          parameter_overrides=[Parameter('max_sample_age', value=1.0)])
-    rig = _Rig(ros_context, node)
-    h = rig.h
-    try:
-        points = h.listen(PointStamped, 'probe/point')
-        pub = h.probe.create_publisher(JointState, 'joint_states', 10)
-        wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
-        stale = time.time_ns() - 3600 * 10**9
-        pub.publish(_js(stale, GOOD_LEGS))
-        wait_for(lambda: points or node.diagnostics.rejected, 5.0, h.spin, 'sample processed')
-        assert not points, f'stale sample (stamp 1 h old) published: {stamp_ns(points[0])}'
-        assert dict(node.diagnostics.rejected) == {'stale': 1}
-        fresh = time.time_ns()
-        pub.publish(_js(fresh, GOOD_LEGS))                 # the node keeps going
-        wait_for(lambda: points, 5.0, h.spin, 'the fresh sample measured')
-        assert [stamp_ns(p) for p in points] == [fresh]
-        rig.assert_counted_on_diagnostics('stale')
-    finally:
-        h.close()
+    rig = _kinematics_rig(harness, ros_context, Parameter('max_sample_age', value=1.0))
+    node, points, pub = rig.node, rig.points, rig.pub
+    stale = time.time_ns() - 3600 * 10**9
+    pub.publish(_js(stale, GOOD_LEGS))
+    wait_for(lambda: points or node.diagnostics.rejected, 5.0, rig.spin, 'sample processed')
+    assert not points, f'stale sample (stamp 1 h old) published: {stamp_ns(points[0])}'
+    assert dict(node.diagnostics.rejected) == {'stale': 1}
+    fresh = time.time_ns()
+    pub.publish(_js(fresh, GOOD_LEGS))                 # the node keeps going
+    wait_for(lambda: points, 5.0, rig.spin, 'the fresh sample measured')
+    assert [stamp_ns(p) for p in points] == [fresh]
+    rig.assert_counted_on_diagnostics('stale')
 
 
-def test_stale_check_off_by_default_for_replays(ros_context) -> None:
+def test_stale_check_off_by_default_for_replays(ros_context, harness) -> None:
     """Default max_sample_age 0: old stamps (a bag replayed without /clock) are measured."""
-    node = KinematicsNode(context=ros_context)
-    h = Harness(ros_context, node)
-    try:
-        points = h.listen(PointStamped, 'probe/point')
-        pub = h.probe.create_publisher(JointState, 'joint_states', 10)
-        wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
-        old = time.time_ns() - 3600 * 10**9
-        pub.publish(_js(old, GOOD_LEGS))
-        wait_for(lambda: points, 5.0, h.spin, 'measured')
-        assert stamp_ns(points[0]) == old and not node.diagnostics.rejected
-    finally:
-        h.close()
+    rig = _kinematics_rig(harness, ros_context)
+    old = time.time_ns() - 3600 * 10**9
+    rig.pub.publish(_js(old, GOOD_LEGS))
+    wait_for(lambda: rig.points, 5.0, rig.spin, 'measured')
+    assert stamp_ns(rig.points[0]) == old and not rig.node.diagnostics.rejected
 
 
 # ---------------------------------------------------------------- target/request
@@ -218,11 +218,10 @@ def test_stale_check_off_by_default_for_replays(ros_context) -> None:
 @pytest.fixture(scope='module')
 def guard(module_context):
     node = WorkspaceGuardNode(context=module_context)
-    rig = _Rig(module_context, node)
+    rig = _Rig(Harness(module_context, node), node)
     rig.accepted = rig.h.listen(PointStamped, 'target/accepted')
     rig.rejected = rig.h.listen(DiagnosticStatus, 'target/rejected')
-    rig.pub = rig.h.probe.create_publisher(PointStamped, 'target/request', 100)
-    wait_for(lambda: rig.pub.get_subscription_count() > 0, 10.0, rig.spin, 'discovery')
+    rig.pub = rig.h.publisher(PointStamped, 'target/request', 100)
     yield rig
     rig.h.close()
 
@@ -279,25 +278,21 @@ def test_bad_target_refused_with_reason_and_guard_keeps_going(guard, case, xyz, 
 @pytest.mark.multiprocess
 def test_executables_refuse_bad_input_and_keep_going(probe, tmp_path) -> None:
     node, spin = probe
-    diags: list = []
-    points: list = []
-    accepted: list = []
-    rejected: list = []
-    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 100)
+    diags = listen(node, DiagnosticArray, '/diagnostics', 100)
     # own namespace: the module's in-process nodes (not spun here) must not count as peers
-    node.create_subscription(PointStamped, '/exe/probe/point', points.append, 100)
-    node.create_subscription(PointStamped, '/exe/target/accepted', accepted.append, 100)
-    node.create_subscription(DiagnosticStatus, '/exe/target/rejected', rejected.append, 100)
-    js = node.create_publisher(JointState, '/exe/joint_states', 100)
-    req = node.create_publisher(PointStamped, '/exe/target/request', 100)
+    points = listen(node, PointStamped, '/exe/probe/point', 100)
+    accepted = listen(node, PointStamped, '/exe/target/accepted', 100)
+    rejected = listen(node, DiagnosticStatus, '/exe/target/rejected', 100)
     kin = node_proc('kinematics_node', tmp_path, '-r', '__ns:=/exe')
     grd = node_proc('workspace_guard_node', tmp_path, '-r', '__ns:=/exe')
     try:
-        wait_for(lambda: js.get_subscription_count() > 0 and req.get_subscription_count() > 0
-                 and node.count_publishers('/exe/probe/point') > 0
-                 and node.count_publishers('/exe/target/accepted') > 0, 30.0, spin,
-                 'discovery')
-        # warm-up: the graph can list a peer before its reader is matched with our writer
+        js = matched_publisher(node, JointState, '/exe/joint_states', 100, spin, timeout=30.0)
+        req = matched_publisher(node, PointStamped, '/exe/target/request', 100, spin,
+                                timeout=30.0)
+        wait_for(lambda: points.matched() and accepted.matched() and rejected.matched(), 30.0,
+                 spin, 'our readers matched by both processes')
+        # warm-up: our reader can be matched before the node's writer matched it (what the
+        # node sends before that is lost), so the warm-up ends on answers
         warm0 = time.time_ns()
         warm = [warm0]
 

@@ -12,7 +12,6 @@ rclpy = pytest.importorskip('rclpy')
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
@@ -28,51 +27,13 @@ from cmm_ros.nodes.workspace_guard_node import WorkspaceGuardNode  # noqa: E402
 pytestmark = pytest.mark.ros
 
 
-class Harness:
-    def __init__(self, ctx, *nodes):
-        self.ex = SingleThreadedExecutor(context=ctx)
-        self.probe = rclpy.create_node('probe_test', context=ctx)
-        self.nodes = [*nodes, self.probe]
-        for n in self.nodes:
-            self.ex.add_node(n)
-        self.got: dict[str, list] = {}
-
-    def listen(self, msg_type, topic, depth=1000):
-        box = self.got.setdefault(topic, [])
-        self.probe.create_subscription(msg_type, topic, box.append, depth)
-        return box
-
-    def spin(self):
-        self.ex.spin_once(timeout_sec=0.01)
-
-    def close(self):
-        for n in self.nodes:
-            self.ex.remove_node(n)
-            n.destroy_node()
-        self.ex.shutdown()
-
-
-@pytest.fixture
-def harness_factory(ros_context):
-    made = []
-
-    def make(*nodes):
-        h = Harness(ros_context, *nodes)
-        made.append(h)
-        return h
-    yield make
-    for h in made:
-        h.close()
-
-
-def test_kinematics_known_point_and_refusals(ros_context, harness_factory) -> None:
+def test_kinematics_known_point_and_refusals(ros_context, harness) -> None:
     # l_min lowered so that a sample can be in range but inconsistent (0.2 m < |(a_i, b_i)|)
     node = KinematicsNode(context=ros_context,
                           parameter_overrides=[Parameter('geometry.l_min', value=0.1)])
-    h = harness_factory(node)
+    h = harness(node)
     poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
     points = h.listen(PointStamped, 'probe/point')
-    pub = h.probe.create_publisher(JointState, 'joint_states', 1000)
     cfg = CmmConfig(convention='rectangular')  # the nodes' default
     target = np.array([0.012, -0.021, 0.41])
     legs = inverse(target, cfg.geometry)
@@ -87,7 +48,7 @@ def test_kinematics_known_point_and_refusals(ros_context, harness_factory) -> No
     short.position = [0.4, 0.4]
     good = joint_state(1_000_000_123, legs, [0, 0, 0])
     back = joint_state(5, legs, [0, 0, 0])                            # stamp_backwards
-    wait_for(lambda: pub.get_subscription_count() > 0, 5.0, h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 1000)
     for m in [*bad, wrong_names, short, good, back]:
         pub.publish(m)
     wait_for(lambda: sum(node.diagnostics.rejected.values()) >= 6 and poses and points, 5.0,
@@ -112,12 +73,11 @@ def test_kinematics_known_point_and_refusals(ros_context, harness_factory) -> No
     assert pose.pose.pose.orientation.w == 1.0
 
 
-def test_diagnostics_report_refusals(ros_context, harness_factory) -> None:
+def test_diagnostics_report_refusals(ros_context, harness) -> None:
     node = KinematicsNode(context=ros_context)
-    h = harness_factory(node)
+    h = harness(node)
     diags = h.listen(DiagnosticArray, '/diagnostics', 10)
-    pub = h.probe.create_publisher(JointState, 'joint_states', 10)
-    wait_for(lambda: pub.get_subscription_count() > 0, 5.0, h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 10)
     pub.publish(joint_state(1, [math.nan, 0.4, 0.4], [0, 0, 0]))
     wait_for(lambda: node.diagnostics.rejected, 5.0, h.spin, 'refusal')
     node.diagnostics.publish()
@@ -132,18 +92,18 @@ def test_diagnostics_report_refusals(ros_context, harness_factory) -> None:
     assert diags[-1].status[0].hardware_id == 'cmm-kinematics'
 
 
-def test_guard_then_interferometer_moves_there(ros_context, harness_factory) -> None:
+def test_guard_then_interferometer_moves_there(ros_context, harness) -> None:
     sim = InterferometerNode(context=ros_context, parameter_overrides=[
         Parameter('rate_hz', value=500.0), Parameter('simulator.max_speed', value=0.1),
         Parameter('simulator.true_geometry', value='nominal'),
         Parameter('simulator.noise_sigma', value=0.0)])
     kin = KinematicsNode(context=ros_context)
     guard = WorkspaceGuardNode(context=ros_context)
-    h = harness_factory(sim, kin, guard)
+    h = harness(sim, kin, guard)
     points = h.listen(PointStamped, 'probe/point')
     rejected = h.listen(DiagnosticStatus, 'target/rejected')
     states = h.listen(JointState, 'joint_states')
-    req = h.probe.create_publisher(PointStamped, 'target/request', 10)
+    req = h.publisher(PointStamped, 'target/request', 10)
     wait_for(lambda: len(points) > 10, 10.0, h.spin, 'measurements')
     for xyz in [(0.0, 0.0, 0.6), (0.05, 0.05, 0.45), (0.01, 0.02, 0.42)]:
         m = PointStamped()
@@ -166,7 +126,7 @@ def test_guard_then_interferometer_moves_there(ros_context, harness_factory) -> 
     assert list(states[0].name) == ['leg_1', 'leg_2', 'leg_3']
 
 
-def test_block_mode_driver_to_kinematics(ros_context, harness_factory) -> None:
+def test_block_mode_driver_to_kinematics(ros_context, harness) -> None:
     """Batched mode: every sample of the driver's blocks comes out of kinematics once."""
     from sensor_msgs.msg import PointCloud2
 
@@ -178,7 +138,7 @@ def test_block_mode_driver_to_kinematics(ros_context, harness_factory) -> None:
         Parameter('simulator.true_geometry', value='nominal')])
     kin = KinematicsNode(context=ros_context,
                          parameter_overrides=[Parameter('block.enabled', value=True)])
-    h = harness_factory(drv, kin)
+    h = harness(drv, kin)
     blocks = h.listen(PointCloud2, 'probe/points_block', depth=100)
     singles = h.listen(PoseWithCovarianceStamped, 'probe/pose')
     wait_for(lambda: len(blocks) >= 6 and len(singles) >= 5, 10.0, h.spin, "blocks")
@@ -202,7 +162,7 @@ def test_block_mode_driver_to_kinematics(ros_context, harness_factory) -> None:
     assert np.all(np.diff(single_ns) == 100 * 50_000)
 
 
-def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_factory) -> None:
+def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness) -> None:
     """max_sample_age: live stamps pass, an hour-old stamp is 'stale'; under use_sim_time the
     node compares with /clock, so a replayed (old) sample passes when /clock is its time."""
     import time
@@ -216,14 +176,12 @@ def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_fa
     sim = KinematicsNode('kin_sim', context=ros_context, namespace='sim',
                          parameter_overrides=[Parameter('max_sample_age', value=1.0),
                                               Parameter('use_sim_time', value=True)])
-    h = harness_factory(live, sim)
+    h = harness(live, sim)
     points = h.listen(PointStamped, 'probe/point')
     sim_points = h.listen(PointStamped, '/sim/probe/point')
-    pub = h.probe.create_publisher(JointState, 'joint_states', 100)
-    sim_pub = h.probe.create_publisher(JointState, '/sim/joint_states', 100)
-    clock_pub = h.probe.create_publisher(Clock, '/clock', 10)
-    wait_for(lambda: pub.get_subscription_count() and sim_pub.get_subscription_count()
-             and clock_pub.get_subscription_count(), 5.0, h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 100)
+    sim_pub = h.publisher(JointState, '/sim/joint_states', 100)
+    clock_pub = h.publisher(Clock, '/clock', 10)
     hour_ago = time.time_ns() - 3600 * 10**9
     pub.publish(joint_state(hour_ago, legs, [0, 0, 0]))
     pub.publish(joint_state(time.time_ns(), legs, [0, 0, 0]))
@@ -246,12 +204,12 @@ def test_stale_samples_refused_against_wall_and_sim_time(ros_context, harness_fa
 
 
 def test_kinematics_waits_for_its_subscribers_before_taking_samples(ros_context,
-                                                                    harness_factory) -> None:
+                                                                    harness) -> None:
     # wait_for_subscribers = 1: no joint_states subscription (so no sample taken, nothing
     # published that a recorder would miss) until probe/point and probe/pose are matched
     node = KinematicsNode(context=ros_context,
                           parameter_overrides=[Parameter('wait_for_subscribers', value=1)])
-    h = harness_factory(node)
+    h = harness(node)
     pub = h.probe.create_publisher(JointState, 'joint_states', 1000)
     for _ in range(20):
         h.spin()
@@ -273,11 +231,11 @@ def test_kinematics_waits_for_its_subscribers_before_taking_samples(ros_context,
 
 
 def test_kinematics_wait_for_subscribers_times_out_with_a_warning(ros_context,
-                                                                   harness_factory) -> None:
+                                                                   harness) -> None:
     node = KinematicsNode(context=ros_context, parameter_overrides=[
         Parameter('wait_for_subscribers', value=1),
         Parameter('wait_for_subscribers_timeout', value=0.2)])
-    h = harness_factory(node)
+    h = harness(node)
     wait_for(lambda: node.state == 'measuring', 5.0, h.spin, 'start after the timeout')
     assert node.started_without_subscribers
     level, message, values = node._status()
@@ -285,18 +243,17 @@ def test_kinematics_wait_for_subscribers_times_out_with_a_warning(ros_context,
     assert 'started without' in message and values['started_without_subscribers'] is True
 
 
-def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness_factory) -> None:
+def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness) -> None:
     from cmm_ros.core.task import random_covariance
     node = KinematicsNode(context=ros_context,
                           parameter_overrides=[Parameter('noise_sigma', value=5e-9)])
-    h = harness_factory(node)
+    h = harness(node)
     diags = h.listen(DiagnosticArray, '/diagnostics', 10)
     poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
-    pub = h.probe.create_publisher(JointState, 'joint_states', 10)
     assert node.uncertainty_split() == {}          # nothing measured yet
     cfg = node.params.config   # the node's own (live default: rectangular)
     target = np.array([0.03, -0.02, 0.38])
-    wait_for(lambda: pub.get_subscription_count() > 0, 5.0, h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 10)
     pub.publish(joint_state(1_000, inverse(target, cfg.geometry), [0, 0, 0]))
     wait_for(lambda: poses, 5.0, h.spin, 'probe/pose')
     sys_cov = output_covariance(target, cfg.geometry, cfg.parameter_covariance)
@@ -371,10 +328,10 @@ def test_block_topics_only_in_block_mode(ros_context) -> None:
             n.destroy_node()
 
 
-def test_diagnostics_status_names_are_fully_qualified(ros_context, harness_factory) -> None:
+def test_diagnostics_status_names_are_fully_qualified(ros_context, harness) -> None:
     kin = KinematicsNode(context=ros_context, namespace='cmm')
     guard = WorkspaceGuardNode(context=ros_context)
-    h = harness_factory(kin, guard)
+    h = harness(kin, guard)
     diags = h.listen(DiagnosticArray, '/diagnostics')
     names = lambda: {s.name for a in diags for s in a.status}  # noqa: E731
     wait_for(lambda: {'/cmm/kinematics_node', '/workspace_guard_node'} <= names(), 5.0, h.spin,

@@ -26,14 +26,20 @@ anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=64)
 triples = st.lists(anyfloat, min_size=3, max_size=3)
 
 
+def _unless_refused(fn, *args):
+    """``fn(*args)``, or None where it raises the documented KinematicsError."""
+    try:
+        return fn(*args)
+    except KinematicsError:
+        return None
+
+
 @settings(max_examples=400, deadline=None)
 @given(triples)
 def test_forward_any_floats(legs):
-    try:
-        p = forward(legs, DESIGN)
-    except KinematicsError:
-        return
-    assert p.shape == (3,) and np.isfinite(p).all() and p[2] > 0
+    p = _unless_refused(forward, legs, DESIGN)
+    if p is not None:
+        assert p.shape == (3,) and np.isfinite(p).all() and p[2] > 0
 
 
 @settings(max_examples=300, deadline=None)
@@ -52,16 +58,15 @@ def test_forward_masked_any_floats(batch):
 @settings(max_examples=300, deadline=None)
 @given(triples)
 def test_inverse_and_covariance_any_floats(point):
-    try:
-        legs = inverse(point, DESIGN)
-    except KinematicsError:
+    legs = _unless_refused(inverse, point, DESIGN)
+    if legs is None:
         assert not np.isfinite(point).all()
         return
     if np.isfinite(legs).all():
-        try:
-            cov = output_covariance(point, DESIGN, SIGMA2)
-            jac = jacobian(point, DESIGN)
-        except KinematicsError:  # singular configuration, e.g. z = 0
+        # refused at a singular configuration, e.g. z = 0
+        cov = _unless_refused(output_covariance, point, DESIGN, SIGMA2)
+        jac = None if cov is None else _unless_refused(jacobian, point, DESIGN)
+        if jac is None:
             return
         # huge coordinates may overflow squares to inf; never a NaN hidden in a valid result
         assert not np.isnan(cov).any() or not np.isfinite(point).all()

@@ -21,7 +21,6 @@ from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped  # noqa: E
 from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from test_nodes_inprocess import Harness  # noqa: E402
 
 from cmm_ros.core.config import CmmConfig  # noqa: E402
 from cmm_ros.core.kinematics import inverse  # noqa: E402
@@ -58,13 +57,12 @@ def _pose_values(p: PoseWithCovarianceStamped) -> list[float]:
             q.orientation.z, q.orientation.w, *p.pose.covariance]
 
 
-def test_kinematics_never_raises_never_publishes_non_finite(ros_context) -> None:
+def test_kinematics_never_raises_never_publishes_non_finite(ros_context, harness) -> None:
     node = KinematicsNode(context=ros_context)
-    h = Harness(ros_context, node)
+    h = harness(node)
     points = h.listen(PointStamped, 'probe/point')
     poses = h.listen(PoseWithCovarianceStamped, 'probe/pose')
-    pub = h.probe.create_publisher(JointState, 'joint_states', 1000)
-    wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 1000)
     stamp = [0]
     handled = [0]
 
@@ -96,22 +94,17 @@ def test_kinematics_never_raises_never_publishes_non_finite(ros_context) -> None
         points.clear()
         poses.clear()
 
-    try:
-        check()
-        assert handled[0] >= 50
-        assert node.diagnostics.count > 0, 'some examples must be measurable'
-        assert sum(node.diagnostics.rejected.values()) > 0
-    finally:
-        h.close()
+    check()
+    assert handled[0] >= 50
+    assert node.diagnostics.count > 0, 'some examples must be measurable'
+    assert sum(node.diagnostics.rejected.values()) > 0
 
 
-def test_guard_never_raises_never_accepts_non_finite(ros_context) -> None:
-    node = WorkspaceGuardNode(context=ros_context)
-    h = Harness(ros_context, node)
+def test_guard_never_raises_never_accepts_non_finite(ros_context, harness) -> None:
+    h = harness(WorkspaceGuardNode(context=ros_context))
     accepted = h.listen(PointStamped, 'target/accepted')
     rejected = h.listen(DiagnosticStatus, 'target/rejected')
-    pub = h.probe.create_publisher(PointStamped, 'target/request', 100)
-    wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
+    pub = h.publisher(PointStamped, 'target/request', 100)
     near = st.floats(min_value=-0.3, max_value=0.6, allow_nan=False)
     coord = st.one_of(anyfloat, near)
     reasons: set[str] = set()
@@ -140,9 +133,6 @@ def test_guard_never_raises_never_accepts_non_finite(ros_context) -> None:
                 if kv.key not in ('frame_id', 'x', 'y', 'z'):
                     assert kv.key == 'stamp_ns' or math.isfinite(float(kv.value)), kv
 
-    try:
-        check()
-        assert accepted, 'some examples must be admissible'
-        assert {'invalid', 'wrong_frame', 'unreachable'} <= reasons
-    finally:
-        h.close()
+    check()
+    assert accepted, 'some examples must be admissible'
+    assert {'invalid', 'wrong_frame', 'unreachable'} <= reasons

@@ -19,7 +19,6 @@ from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PointStamped  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
-from test_nodes_inprocess import Harness  # noqa: E402
 
 from cmm_ros.bag.writer import BagWriteError  # noqa: E402
 from cmm_ros.core.config import CmmConfig  # noqa: E402
@@ -35,19 +34,6 @@ pytestmark = pytest.mark.ros
 
 GOOD = (0.0, 0.01, 0.4)
 YEAR_2038_NS = 2_145_916_800 * 10**9
-
-
-@pytest.fixture
-def harness(ros_context):
-    made = []
-
-    def make(*nodes):
-        h = Harness(ros_context, *nodes)
-        made.append(h)
-        return h
-    yield make
-    for h in made:
-        h.close()
 
 
 def _target(xyz, frame='cmm_frame', stamp_ns: int | None = 0, nanosec: int | None = None
@@ -79,8 +65,7 @@ def test_driver_refuses_and_counts_what_the_guard_should_have_refused(ros_contex
         Parameter('rate_hz', value=100.0), Parameter('simulator.true_geometry',
                                                      value='nominal')])
     h = harness(sim)
-    pub = h.probe.create_publisher(PointStamped, 'target/accepted', 100)
-    wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
+    pub = h.publisher(PointStamped, 'target/accepted', 100)
     start = sim.machine.target.copy()
     for xyz, frame, _ in DRIVER_BAD:          # straight onto target/accepted: no guard
         pub.publish(_target(xyz, frame))
@@ -108,10 +93,8 @@ def test_guard_refuses_stale_future_and_invalid_stamps(ros_context, harness) -> 
     acc = h.listen(PointStamped, 'target/accepted')
     rej = h.listen(DiagnosticStatus, 'target/rejected')
     srej = h.listen(DiagnosticStatus, '/strict/target/rejected')
-    pub = h.probe.create_publisher(PointStamped, 'target/request', 100)
-    spub = h.probe.create_publisher(PointStamped, '/strict/target/request', 100)
-    wait_for(lambda: pub.get_subscription_count() and spub.get_subscription_count(), 10.0,
-             h.spin, 'discovery')
+    pub = h.publisher(PointStamped, 'target/request', 100)
+    spub = h.publisher(PointStamped, '/strict/target/request', 100)
     now = time.time_ns()
     cases = [(_target(GOOD, stamp_ns=now - 3600 * 10**9), 'stale'),   # a replayed request
              (_target(GOOD, stamp_ns=YEAR_2038_NS), 'future'),
@@ -133,8 +116,7 @@ def test_guard_counts_requests_it_dropped(ros_context, harness) -> None:
     guard = WorkspaceGuardNode(context=ros_context)
     h = harness(guard)
     acc = h.listen(PointStamped, 'target/accepted', 10000)
-    pub = h.probe.create_publisher(PointStamped, 'target/request', 10000)
-    wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
+    pub = h.publisher(PointStamped, 'target/request', 10000)
     last = {'n': -1, 't': time.monotonic()}
 
     def settled() -> bool:
@@ -167,10 +149,8 @@ def test_future_stamp_refused_and_does_not_block_later_samples(ros_context, harn
     h = harness(kin)
     points = h.listen(PointStamped, 'probe/point')
     blocks = h.listen(PointCloud2, 'probe/points_block')
-    pub = h.probe.create_publisher(JointState, 'joint_states', 100)
-    bpub = h.probe.create_publisher(PointCloud2, 'joint_states_block', 10)
-    wait_for(lambda: pub.get_subscription_count() and bpub.get_subscription_count(), 10.0,
-             h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 100)
+    bpub = h.publisher(PointCloud2, 'joint_states_block', 10)
     legs = inverse(np.array(GOOD), CmmConfig().geometry)
     pub.publish(joint_state(YEAR_2038_NS, legs, [0, 0, 0]))
     bad = joint_state(time.time_ns(), legs, [0, 0, 0])
@@ -195,8 +175,7 @@ def test_samples_missing_from_the_stream_counted_on_the_grid(ros_context, harnes
     kin = KinematicsNode(context=ros_context)
     h = harness(kin)
     points = h.listen(PointStamped, 'probe/point')
-    pub = h.probe.create_publisher(JointState, 'joint_states', 1000)
-    wait_for(lambda: pub.get_subscription_count() > 0, 10.0, h.spin, 'discovery')
+    pub = h.publisher(JointState, 'joint_states', 1000)
     legs = inverse(np.array(GOOD), CmmConfig().geometry)
     t0 = time.time_ns() - 10**9
     sent = [k for k in range(200) if not (50 <= k < 80 or k == 150)]   # 31 missing
