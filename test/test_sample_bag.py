@@ -89,40 +89,24 @@ def test_reprocess_sample_is_exact_with_recorded_config_and_explained_with_anoth
 
 
 @pytest.mark.ros
-def test_replay_sample_into_fresh_kinematics_node_reproduces_recorded_points(ros_context):
+def test_replay_sample_into_fresh_kinematics_node_reproduces_recorded_points(ros_context,
+                                                                             harness):
     pytest.importorskip('rclpy')
     from geometry_msgs.msg import PointStamped
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from cmm_ros.nodes.kinematics_node import KinematicsNode
     from cmm_ros.nodes.replay_node import BagReplay
     from cmm_ros.wire import cdr
 
     recorded = read_probe_points(SAMPLE)
-    kin = KinematicsNode(context=ros_context)
-    got: list[bytes] = []
-    sink = Node('sample_sink', context=ros_context)
-    sink_sub = sink.create_subscription(PointStamped, '/probe/point', got.append,
-                                        QoSProfile(depth=5000,
-                                                   reliability=ReliabilityPolicy.RELIABLE),
-                                        raw=True)
     replay = BagReplay(SAMPLE, ['joint_states'], rate=4.0, autostart=False, context=ros_context)
-    ex = SingleThreadedExecutor(context=ros_context)
-    for n in (kin, sink, replay):
-        ex.add_node(n)
-    try:
-        def spin() -> None:
-            ex.spin_once(timeout_sec=0.005)
-        wait_for(lambda: replay._pubs['/joint_states'].get_subscription_count() >= 1
-                 and sink_sub.get_publisher_count() >= 1, 10.0, spin, 'graph')
-        replay.play()
-        wait_for(lambda: len(got) >= len(recorded), 30.0, spin, 'all probe points')
-    finally:
-        ex.shutdown()
-        for n in (kin, sink, replay):
-            n.destroy_node()
+    h = harness(KinematicsNode(context=ros_context), replay)
+    got = h.listen(PointStamped, '/probe/point', 5000, raw=True)   # RELIABLE, keeps 5000
+    # matched both ways before the first sample: none of the replay is lost
+    wait_for(lambda: replay._pubs['/joint_states'].get_subscription_count() >= 1
+             and got.matched(), 10.0, h.spin, 'replay and probe matched')
+    replay.play()
+    wait_for(lambda: len(got) >= len(recorded), 30.0, h.spin, 'all probe points')
     mine = cdr.decode_batch(got, cdr.parse_point_stamped, {'point': 3})
     np.testing.assert_array_equal(mine.stamp_ns, recorded.stamp_ns)
     np.testing.assert_allclose(mine.values['point'], recorded.point, rtol=0, atol=1e-12)
