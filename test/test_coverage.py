@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _faults import node_proc
 from conftest import CONFIG, REPO, wait_for
 from scipy.stats import binomtest, chi2
 
@@ -235,22 +237,14 @@ def _through_node(probe, legs: np.ndarray, namespace: str = ''):
 NODE_NOISE = 1e-9  # kinematics_node's default noise_sigma, m
 
 
-def _start_node(params: Path, log: Path) -> subprocess.Popen:
-    with open(log, 'wb') as fh:  # the child keeps its own descriptor
-        return subprocess.Popen([str(Path(sys.executable).parent / 'kinematics_node'),
-                                 '--ros-args', '--params-file', str(params)],
-                                stdout=fh, stderr=subprocess.STDOUT)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
-    assert proc.returncode in (0, -15), f'kinematics_node exited with {proc.returncode}'
+def _through_node_process(probe, params: Path, log_dir: Path, legs: np.ndarray):
+    """:func:`_through_node` with ``kinematics_node --params-file params`` as a process."""
+    proc = node_proc('kinematics_node', log_dir, params=params)
+    try:
+        return _through_node(probe, legs)
+    finally:
+        rc = proc.stop(signal.SIGTERM, timeout=10.0)
+        assert rc in (0, -15), f'kinematics_node exited with {rc}'
 
 
 @pytest.mark.ros
@@ -259,11 +253,7 @@ def test_node_with_config_file_covers_1000_machines(probe, tmp_path: Path) -> No
     """kinematics_node --params-file config/cmm.yaml: 1000 machines x 15 envelope points."""
     cfg = load_config(CONFIG)
     legs, truth = _legs(cfg.geometry, cfg.tolerances, 1000, 2026)
-    proc = _start_node(CONFIG, tmp_path / 'kin.log')
-    try:
-        pts, cov = _through_node(probe, legs)
-    finally:
-        _stop(proc)
+    pts, cov = _through_node_process(probe, CONFIG, tmp_path, legs)
     # the node publishes the total of one sample: geometry plus its noise_sigma (1 nm)
     model = KinematicsModel(cfg.geometry,
                             total_parameter_covariance(cfg.parameter_covariance, NODE_NOISE), 1e-6)
@@ -292,11 +282,7 @@ def test_node_with_calibrated_file_publishes_the_posterior(probe, tmp_path: Path
     cfg = load_config(out)
     true = virtual_machine(LIVE.geometry, LIVE.tolerances, 0)
     legs = inverse(POINTS, true)
-    proc = _start_node(out, tmp_path / 'kin.log')
-    try:
-        pts, cov = _through_node(probe, legs)
-    finally:
-        _stop(proc)
+    pts, cov = _through_node_process(probe, out, tmp_path, legs)
     expect = output_covariance(pts, cfg.geometry,
                                total_parameter_covariance(cfg.parameter_covariance, NODE_NOISE))
     np.testing.assert_allclose(cov, expect, rtol=1e-9, atol=1e-9 * np.abs(expect).max())

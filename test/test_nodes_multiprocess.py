@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
+import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _faults import Proc, node_proc
 from conftest import CONFIG, wait_for
 
 rclpy = pytest.importorskip('rclpy')
@@ -25,28 +24,17 @@ from cmm_ros.nodes.messages import covariance_from_pose, joint_state  # noqa: E4
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiprocess]
 
-BIN = Path(sys.executable).parent
+def start(exe: str, log_dir: Path, params: Path = CONFIG) -> Proc:
+    """An executable with ``--ros-args --params-file params``, its output in ``log_dir``."""
+    return node_proc(exe, log_dir, params=params)
 
 
-def start(exe: str, params: Path = CONFIG, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([str(BIN / exe), '--ros-args', '--params-file', str(params), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ))
+def stop(proc: Proc) -> int:
+    """SIGTERM, wait (bounded), SIGKILL if needed; the exit status."""
+    return proc.stop(signal.SIGTERM, timeout=5.0)
 
 
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-
-
-
-
-def test_kinematics_process_known_point(probe) -> None:
+def test_kinematics_process_known_point(probe, tmp_path) -> None:
     node, spin = probe
     poses: list = []
     node.create_subscription(PoseWithCovarianceStamped, 'probe/pose', poses.append, 100)
@@ -54,7 +42,7 @@ def test_kinematics_process_known_point(probe) -> None:
     cfg = load_config(CONFIG)
     target = np.array([0.03, -0.02, 0.38])
     legs = inverse(target, cfg.geometry)
-    proc = start('kinematics_node')
+    proc = start('kinematics_node', tmp_path)
     try:
         stamp = 0
 
@@ -77,14 +65,14 @@ def test_kinematics_process_known_point(probe) -> None:
     assert pose.header.frame_id == 'cmm_frame'
 
 
-def test_guard_process_verdicts(probe) -> None:
+def test_guard_process_verdicts(probe, tmp_path) -> None:
     node, spin = probe
     accepted: list = []
     rejected: list = []
     sub_acc = node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10)
     sub_rej = node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
     pub = node.create_publisher(PointStamped, 'target/request', 10)
-    proc = start('workspace_guard_node')
+    proc = start('workspace_guard_node', tmp_path)
 
     def request(xyz) -> None:
         m = PointStamped()
@@ -115,11 +103,12 @@ def test_guard_process_verdicts(probe) -> None:
 def test_invalid_params_file_exits_nonzero_naming_parameter(tmp_path, exe) -> None:
     bad = tmp_path / 'bad.yaml'
     bad.write_text(CONFIG.read_text().replace('l_min: 0.300', 'l_min: 0.600'))
-    proc = start(exe, bad)
+    proc = start(exe, tmp_path, bad)
     try:
-        out, err = proc.communicate(timeout=30)
+        proc.popen.wait(timeout=30)
     finally:
-        stop(proc)
-    assert proc.returncode == 2
-    assert 'geometry.l_min' in err
-    assert 'Traceback' not in err
+        rc = stop(proc)
+    out = proc.output()           # stdout and stderr
+    assert rc == 2, out
+    assert 'geometry.l_min' in out
+    assert 'Traceback' not in out
