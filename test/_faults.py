@@ -213,6 +213,11 @@ def statuses(arrays: Iterable[Any], name: str) -> list[Any]:
     return [s for arr in arrays for s in arr.status if s.name == _fq(name)]
 
 
+def node_values(arrays: Iterable[Any], name: str) -> list[dict[str, str]]:
+    """The KeyValues of every status of node ``name``, in the order received."""
+    return [diag_values(s) for s in statuses(arrays, name)]
+
+
 def stamp_ns(msg: Any) -> int:
     st = msg.header.stamp
     return int(st.sec) * 1_000_000_000 + int(st.nanosec)
@@ -270,6 +275,42 @@ def bag_diagnostics(path: Path, name: str) -> list[tuple[int, dict[str, str]]]:
             if s.name == _fq(name):
                 out.append((m.log_time_ns, diag_values(s)))
     return out
+
+
+class Chain:
+    """The loss tests' chain, each link its own process, started on matching (no sleep).
+
+    ``session_recorder`` of ``topics`` into ``bag``; with ``kinematics``, a
+    ``kinematics_node`` that takes no sample before probe/point and probe/pose are matched;
+    ``interferometer_node`` at 1 kHz (:func:`driver_proc`) whose clock starts once
+    ``readers`` joint_states subscriptions are matched and which then spends ``budget``
+    sample periods (published or counted ``samples_skipped``; 0 = no budget). A context
+    manager: every process stopped on exit, driver first; exit codes in ``rcs``.
+    """
+
+    def __init__(self, log_dir: Path, bag: Path, topics: Sequence[str], *, readers: int,
+                 budget: int = 0, kinematics: bool = False):
+        self.recorder = recorder_proc(bag, log_dir, topics)
+        self.kinematics = None
+        if kinematics:
+            self.kinematics = node_proc('kinematics_node', log_dir, '-p', 'wait_for_subscribers:=1',
+                                        '-p', 'wait_for_subscribers_timeout:=120.0')
+        self.driver = driver_proc(log_dir, '-p', f'max_samples:={int(budget)}', readers=readers)
+        self.rcs: dict[str, int] = {}
+
+    def stop(self) -> dict[str, int]:
+        """Stop (bounded) the driver, the kinematics node, the recorder; their exit codes."""
+        for key in ('driver', 'kinematics', 'recorder'):
+            proc = getattr(self, key)
+            if proc is not None:
+                self.rcs[key] = proc.stop()
+        return self.rcs
+
+    def __enter__(self) -> Chain:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
 class Stack:

@@ -4,29 +4,39 @@
 from __future__ import annotations
 
 import re
-import signal
 import time
 
 import numpy as np
 import pytest
-from _faults import bag_diagnostics, grid_gaps, node_proc, recorder_proc, wait_file_quiet
+from _faults import (
+    Chain,
+    bag_diagnostics,
+    grid_gaps,
+    listen,
+    matched_publisher,
+    node_proc,
+    node_values,
+    pause,
+    sigstopped,
+    wait_file_quiet,
+)
 from conftest import wait_for
 
 rclpy = pytest.importorskip('rclpy')
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import PointStamped  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
 
 from cmm_ros.bag.reader import iter_messages, read_joint_states  # noqa: E402
+from cmm_ros.nodes.qos import command_qos, data_qos, diagnostics_qos  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.multiprocess, pytest.mark.slow]
 
 PERIOD_NS = 1_000_000
 STOP_S = 3.0
-
-
-def _sleep(spin, seconds: float) -> None:
-    end = time.monotonic() + seconds
-    wait_for(lambda: time.monotonic() >= end, seconds + 5.0, spin, f'{seconds} s')
+BUDGET = 10_000     # sample periods the driver spends (10 s at 1 kHz), from matching on
 
 
 def _metadata(path) -> dict[str, dict[str, str]]:
@@ -35,7 +45,6 @@ def _metadata(path) -> dict[str, dict[str, str]]:
 
 
 def _point_stamps(path) -> np.ndarray:
-    from geometry_msgs.msg import PointStamped
     from rclpy.serialization import deserialize_message
     out = []
     for m in iter_messages(path, '/probe/point'):
@@ -44,60 +53,46 @@ def _point_stamps(path) -> np.ndarray:
     return np.array(out, dtype=np.int64)
 
 
+def _states(diags, name: str, done) -> list[dict[str, str]]:
+    """The statuses of node ``name`` received so far for which ``done(values)`` holds."""
+    return [v for v in node_values(diags, name) if done(v)]
+
+
+def _driver_done(v: dict[str, str]) -> bool:
+    return v.get('state') == 'done'
+
+
 def test_sigstop_of_the_recorder_loss_counted_exactly(probe, tmp_path) -> None:
     """The truth is the driver's own budget: it publishes or skips exactly BUDGET sample
     periods, starting only once the recorder and this probe are matched, so every one of
     them is recorded, lost by the recorder or counted as skipped by the driver (a starved
     driver under load skips; the recorder cannot see that in sequence numbers)."""
-    from _faults import diag_values, statuses
-    from diagnostic_msgs.msg import DiagnosticArray
-    from sensor_msgs.msg import JointState
-
-    from cmm_ros.nodes.qos import data_qos, diagnostics_qos
     node, spin = probe
-    budget = 10_000
-    seen: list = []
-    diags: list = []
-    node.create_subscription(JointState, 'joint_states', seen.append, data_qos(1000))
-    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, diagnostics_qos())
+    seen = listen(node, JointState, 'joint_states', data_qos(1000))
+    diags = listen(node, DiagnosticArray, '/diagnostics', diagnostics_qos())
     bag = tmp_path / 'stopped.mcap'
-    rec = recorder_proc(bag, tmp_path, ['joint_states'])
-    sim = None
-
-    def driver_done() -> dict[str, str] | None:
-        done = [diag_values(s) for s in statuses(diags, 'interferometer_node')]
-        done = [v for v in done if v.get('state') == 'done']
-        return done[-1] if done else None
-    try:
-        wait_for(lambda: node.count_subscribers('joint_states') >= 2, 30.0, spin, 'recorder')
-        sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
-                        '-p', 'simulator.true_geometry:=nominal',
-                        '-p', f'max_samples:={budget}', '-p', 'wait_for_subscribers:=2')
+    # the driver's clock starts once the recorder and this probe are matched (2 readers)
+    with Chain(tmp_path, bag, ['joint_states'], readers=2, budget=BUDGET) as chain:
         wait_for(lambda: len(seen) >= 300, 60.0, spin, 'samples flowing')
-        rec.popen.send_signal(signal.SIGSTOP)
-        _sleep(spin, STOP_S)
-        rec.popen.send_signal(signal.SIGCONT)
-        wait_for(driver_done, 60.0, spin, 'the driver to spend its budget')
-        final = driver_done()
-        assert final is not None
-        sim.stop()
+        with sigstopped(chain.recorder):
+            pause(STOP_S, spin)
+        wait_for(lambda: _states(diags, 'interferometer_node', _driver_done), 60.0, spin,
+                 'the driver to spend its budget')
+        final = _states(diags, 'interferometer_node', _driver_done)[-1]
+        chain.driver.stop()
         wait_file_quiet(bag, 1.0, 30.0)
-    finally:
-        if sim is not None:
-            sim.stop()
-        rec.popen.send_signal(signal.SIGCONT)
-        rc = rec.stop()
-    out = rec.output()
+    rc = chain.rcs['recorder']
+    out = chain.recorder.output()
     js = read_joint_states(bag)
     skipped = int(final['samples_skipped'])
-    assert int(final['samples_published']) + skipped == budget
+    assert int(final['samples_published']) + skipped == BUDGET
     missing, largest = grid_gaps(js.stamp_ns, PERIOD_NS)
     m = re.search(r'session_recorder: lost (\d+) message', out)
     assert m, out
     counted = int(m.group(1))
     meta = _metadata(bag)['cmm_ros.recording']
-    truth = budget - skipped - len(js.stamp_ns)
-    print(f'recorder SIGSTOP {STOP_S} s at 1 kHz: {len(js.stamp_ns)} of {budget} joint_states '
+    truth = BUDGET - skipped - len(js.stamp_ns)
+    print(f'recorder SIGSTOP {STOP_S} s at 1 kHz: {len(js.stamp_ns)} of {BUDGET} joint_states '
           f'recorded, driver skipped {skipped}, lost {truth} (grid: {missing} missing, largest '
           f'gap {largest}); recorder counted {counted}, exit {rc}, record '
           f'{meta["complete"]} lost_total {meta["lost_total"]}')
@@ -108,34 +103,30 @@ def test_sigstop_of_the_recorder_loss_counted_exactly(probe, tmp_path) -> None:
 
 
 def test_sigstop_of_kinematics_loss_counted_exactly(probe, tmp_path) -> None:
-    from geometry_msgs.msg import PointStamped
-
-    from cmm_ros.nodes.qos import data_qos
+    """The truth is the grid of the recorded probe points. The driver spends a budget of
+    BUDGET periods, so the end is known: once kinematics has taken or counted missing
+    every one of them (samples_accepted + rejected_total + samples_missing, said in two
+    statuses: the earlier has reached the recorder), its last recorded status is final."""
     node, spin = probe
-    seen: list = []
-    node.create_subscription(PointStamped, 'probe/point', seen.append, data_qos(1000))
+    seen = listen(node, PointStamped, 'probe/point', data_qos(1000))
+    diags = listen(node, DiagnosticArray, '/diagnostics', diagnostics_qos())
     bag = tmp_path / 'kin.mcap'
-    rec = recorder_proc(bag, tmp_path, ['probe/point', 'probe/pose', '/diagnostics'])
+
+    def drained(v: dict[str, str]) -> bool:   # every period taken, refused or missing
+        return (int(v['samples_accepted']) + int(v['rejected_total'])
+                + int(v['samples_missing'])) >= BUDGET
     # the chain starts on matching, not on a sleep: kinematics waits for the recorder's
     # (and this probe's) readers, the driver's clock for kinematics' subscription
-    kin = node_proc('kinematics_node', tmp_path, '-p', 'wait_for_subscribers:=1')
-    sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
-                    '-p', 'simulator.true_geometry:=nominal', '-p', 'wait_for_subscribers:=1')
-    try:
+    with Chain(tmp_path, bag, ['probe/point', 'probe/pose', '/diagnostics'], readers=1,
+               budget=BUDGET, kinematics=True) as chain:
         wait_for(lambda: len(seen) >= 300, 60.0, spin, 'probe points flowing')
-        kin.popen.send_signal(signal.SIGSTOP)
-        _sleep(spin, STOP_S)
-        kin.popen.send_signal(signal.SIGCONT)
-        _sleep(spin, 3.0)           # two kinematics statuses after the gap
-        sim.stop()
-        _sleep(spin, 2.5)
+        with sigstopped(chain.kinematics):
+            pause(STOP_S, spin)
+        wait_for(lambda: len(_states(diags, 'kinematics_node', drained)) >= 2, 60.0, spin,
+                 'kinematics to account for the driver\'s whole budget, twice')
+        chain.driver.stop()
         wait_file_quiet(bag, 1.0, 30.0)
-    finally:
-        sim.stop()
-        kin.popen.send_signal(signal.SIGCONT)
-        kin.stop()
-        rec.stop()
-    out = rec.output()
+    out = chain.recorder.output()
     pts = _point_stamps(bag)
     grid_missing, largest = grid_gaps(pts, PERIOD_NS)
     m = re.search(r'session_recorder: lost (\d+) message', out)
@@ -152,22 +143,12 @@ def test_sigstop_of_kinematics_loss_counted_exactly(probe, tmp_path) -> None:
 
 
 def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) -> None:
-    from _faults import diag_values, statuses
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-    from geometry_msgs.msg import PointStamped
-
-    from cmm_ros.nodes.qos import command_qos, diagnostics_qos
     node, spin = probe
     # no stamp check here: every request that reaches the guard is accepted
     guard = node_proc('workspace_guard_node', tmp_path, '-p', 'guard.max_request_age:=0.0')
-    accepted: list = []
-    diags: list = []
-    sub_acc = node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10000)
-    rejected: list = []
-    sub_rej = node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append,
-                                       10000)
-    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, diagnostics_qos())
-    pub = node.create_publisher(PointStamped, 'target/request', command_qos())  # keeps 100
+    accepted = listen(node, PointStamped, 'target/accepted', 10000)
+    rejected = listen(node, DiagnosticStatus, 'target/rejected', 10000)
+    diags = listen(node, DiagnosticArray, '/diagnostics', diagnostics_qos())
 
     def request(y: float = 0.01) -> None:
         m = PointStamped()
@@ -177,33 +158,31 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
         pub.publish(m)
     try:
         # matched both ways (not only seen in the graph): request and verdict delivered
-        wait_for(lambda: pub.get_subscription_count() >= 1
-                 and sub_acc.get_publisher_count() >= 1
-                 and sub_rej.get_publisher_count() >= 1, 30.0, spin, 'guard')
+        pub = matched_publisher(node, PointStamped, 'target/request', command_qos(), spin,
+                                timeout=30.0)                                # keeps 100
+        wait_for(lambda: accepted.matched() and rejected.matched(), 30.0, spin, 'guard')
         request()
         wait_for(lambda: accepted, 30.0, spin, 'first verdict')
         before = len(accepted)
-        guard.popen.send_signal(signal.SIGSTOP)
         sent = 0
-        start = time.monotonic()
-        while time.monotonic() - start < STOP_S:      # 100 Hz for 3 s while it is stopped
-            if sent < (time.monotonic() - start) * 100:
-                request()
-                sent += 1
-            spin()
-        request(0.011)            # the last one, marked: it is always in the history
-        sent += 1
-        guard.popen.send_signal(signal.SIGCONT)
+        with sigstopped(guard):
+            start = time.monotonic()
+            while time.monotonic() - start < STOP_S:  # 100 Hz for 3 s while it is stopped
+                if sent < (time.monotonic() - start) * 100:
+                    request()
+                    sent += 1
+                spin()
+            request(0.011)            # the last one, marked: it is always in the history
+            sent += 1
         wait_for(lambda: accepted and accepted[-1].point.y == 0.011, 30.0, spin,
                  'the last request answered')
         answered = len(accepted) - before
         n_diag = len(diags)
-        wait_for(lambda: statuses(diags[n_diag:], 'workspace_guard_node'), 10.0, spin,
+        wait_for(lambda: node_values(diags[n_diag:], 'workspace_guard_node'), 10.0, spin,
                  'a status after the backlog')
     finally:
-        guard.popen.send_signal(signal.SIGCONT)
         guard.stop()
-    status = diag_values(statuses(diags[n_diag:], 'workspace_guard_node')[-1])
+    status = node_values(diags[n_diag:], 'workspace_guard_node')[-1]
     counted = int(status['requests_dropped'])
     print(f'guard SIGSTOP {STOP_S} s: {sent} requests sent during the stop, {answered} '
           f'answered, counted dropped {counted}')
@@ -212,26 +191,25 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
 
 
 def test_sigstop_of_the_driver_skipped_samples_counted_exactly(probe, tmp_path) -> None:
+    """The truth is the grid of the recorded joint_states; the driver counts what it could
+    not publish (samples_skipped). It spends a budget, so its final count is known: the
+    last recorded status once it said 'done' twice (the earlier has reached the recorder)."""
     node, spin = probe
+    diags = listen(node, DiagnosticArray, '/diagnostics', diagnostics_qos())
     bag = tmp_path / 'drv.mcap'
-    rec = recorder_proc(bag, tmp_path, ['joint_states', '/diagnostics'])
     # the driver's clock starts once the recorder's reader is matched
-    sim = node_proc('interferometer_node', tmp_path, '-p', 'rate_hz:=1000.0',
-                    '-p', 'simulator.true_geometry:=nominal', '-p', 'wait_for_subscribers:=1')
-    try:
-        wait_for(lambda: bag.exists() and bag.stat().st_size > 20_000, 30.0, spin,
-                 'recording under way')
-        sim.popen.send_signal(signal.SIGSTOP)
-        _sleep(spin, STOP_S)
-        sim.popen.send_signal(signal.SIGCONT)
-        _sleep(spin, 3.0)            # two driver statuses after the gap
-        sim.stop()
+    with Chain(tmp_path, bag, ['joint_states', '/diagnostics'], readers=1,
+               budget=BUDGET) as chain:
+        wait_for(lambda: _states(diags, 'interferometer_node',
+                                 lambda v: v.get('state') == 'publishing'), 30.0, spin,
+                 'the driver publishing')
+        with sigstopped(chain.driver):
+            pause(STOP_S, spin)
+        wait_for(lambda: len(_states(diags, 'interferometer_node', _driver_done)) >= 2, 60.0,
+                 spin, 'the driver to spend its budget, said twice')
+        chain.driver.stop()
         wait_file_quiet(bag, 1.0, 30.0)
-    finally:
-        sim.popen.send_signal(signal.SIGCONT)
-        sim.stop()
-        rec.stop()
-    out = rec.output()
+    out = chain.recorder.output()
     js = read_joint_states(bag)
     missing, largest = grid_gaps(js.stamp_ns, PERIOD_NS)
     skipped = int(bag_diagnostics(bag, 'interferometer_node')[-1][1]['samples_skipped'])
