@@ -316,8 +316,12 @@ class Chain:
 class Stack:
     """recorder + kinematics + guard + interferometer, each its own process.
 
-    Started in that order; the interferometer only once the recorder and the kinematics
-    node are matched on ``joint_states``, so that the stream is complete from its start.
+    Started together, each link gated on matching: the kinematics node takes no sample
+    before the recorder matched its probe/* publishers (and only then subscribes
+    joint_states), and the interferometer's clock starts once joint_states has 2 matched
+    subscriptions (the recorder and the kinematics node), so both streams are complete
+    from their start. The constructor returns once the guard's verdict publisher is
+    matched with the probe (``verdicts`` collects target/accepted).
     """
 
     KINEMATICS_ARGS = ('-p', 'wait_for_subscribers:=1')
@@ -326,26 +330,27 @@ class Stack:
 
     def __init__(self, tmp: Path, probe: Any, spin: Any, rate_hz: float, bag: Path,
                  sim_args: Sequence[str] = ()):
+        from geometry_msgs.msg import PointStamped
         self.tmp, self.probe, self.spin, self.bag = tmp, probe, spin, bag
         self.rate_hz = rate_hz
         self.drain_s = 2.0
         self.procs: dict[str, Proc] = {}
         self.procs['recorder'] = recorder_proc(bag, tmp, self.TOPICS,
                                                extra=['--config', str(CONFIG)])
-        # the kinematics node takes no sample before the recorder matched its probe/*
-        # publishers (wait_for_subscribers), so every point it publishes is recorded
         self.procs['kinematics'] = node_proc('kinematics_node', tmp, *self.KINEMATICS_ARGS,
                                              tag='kinematics_1')
         self.procs['guard'] = node_proc('workspace_guard_node', tmp)
-        # the recorder and the kinematics node subscribe joint_states
-        wait_for(lambda: probe.count_subscribers('joint_states') >= 2
-                 and probe.count_subscribers('probe/point') >= 1
-                 and probe.count_publishers('probe/point') >= 1
-                 and probe.count_publishers('target/accepted') >= 1, 60.0, spin,
-                 'recorder, kinematics and guard up')
         self.procs['interferometer'] = node_proc(
             'interferometer_node', tmp, '-p', f'rate_hz:={float(rate_hz)}',
-            '-p', 'simulator.true_geometry:=nominal', *sim_args)
+            '-p', 'simulator.true_geometry:=nominal', '-p', 'wait_for_subscribers:=2',
+            *sim_args)
+        self.verdicts = listen(probe, PointStamped, 'target/accepted', 100)
+        try:
+            wait_for(self.verdicts.matched, 60.0, spin, 'the guard matched')
+        except AssertionError:
+            for proc in self.procs.values():
+                proc.stop()
+            raise
 
     def restart_kinematics(self, n: int) -> Proc:
         self.procs['kinematics'] = node_proc('kinematics_node', self.tmp, *self.KINEMATICS_ARGS,

@@ -12,12 +12,12 @@ import time
 
 import numpy as np
 import pytest
-from _faults import Stack, bag_diagnostics, grid_gaps, statuses
+from _faults import Stack, bag_diagnostics, grid_gaps, listen, pause, statuses
 from conftest import wait_for
 
 rclpy = pytest.importorskip('rclpy')
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PointStamped  # noqa: E402
 
 from cmm_ros.bag.reader import bag_info, read_joint_states, read_probe_points  # noqa: E402
@@ -29,21 +29,10 @@ PERIOD_NS = int(1e9 / RATE)
 GAP_S = 2.5
 
 
-
-
-def _pause(seconds: float, spin) -> None:
-    end = time.monotonic() + seconds
-    wait_for(lambda: time.monotonic() >= end, seconds + 5.0, spin, f'{seconds} s pause')
-
-
 def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path) -> None:
     node, spin = probe
-    diags: list = []
-    accepted: list = []
-    rejected: list = []
-    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 100)
-    node.create_subscription(PointStamped, 'target/accepted', accepted.append, 10)
-    node.create_subscription(DiagnosticStatus, 'target/rejected', rejected.append, 10)
+    diags = listen(node, DiagnosticArray, '/diagnostics', 100)
+    accepted = listen(node, PointStamped, 'target/accepted', 10)
     req = node.create_publisher(PointStamped, 'target/request', 10)
     bag = tmp_path / 'restart.mcap'
     t0 = time.monotonic()
@@ -54,8 +43,8 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
             st = statuses(diags, 'kinematics_node')
             return int(st[-1].values and dict((kv.key, kv.value) for kv in st[-1].values)
                        .get('count', 0)) if st else 0
-        def counting() -> int:
-            return sum(1 for st in statuses(diags, 'kinematics_node')
+        def counting(since: int = 0) -> int:
+            return sum(1 for st in statuses(diags[since:], 'kinematics_node')
                        if any(kv.key == 'count' and kv.value != '0' for kv in st.values))
         # two statuses with a count: the earlier one has surely reached the recorder (the
         # last one before a SIGKILL may not: its reliable repair dies with the process)
@@ -65,7 +54,7 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
         kin.popen.send_signal(signal.SIGKILL)
         kin.popen.wait(timeout=10)
         n_diag = len(diags)
-        _pause(GAP_S, spin)
+        pause(GAP_S, spin)
         # the others keep reporting (a condition, bounded: a 1 Hz status can be late by
         # seconds on a loaded machine, so no "within the gap" timing is asserted)
         wait_for(lambda: statuses(diags[n_diag:], 'interferometer_node')
@@ -83,9 +72,14 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
         m = PointStamped()
         m.header.frame_id = 'cmm_frame'
         m.point.x, m.point.y, m.point.z = 0.0, 0.01, 0.41
+        # matched both ways before the one request: neither it nor its verdict can be lost
+        wait_for(lambda: req.get_subscription_count() >= 1 and accepted.matched(), 30.0, spin,
+                 'the guard matched with this probe')
         req.publish(m)
         wait_for(lambda: accepted, 10.0, spin, 'guard still answering')
-        _pause(1.5, spin)
+        # two statuses of the new process with a count: the earlier one has surely reached
+        # the recorder (as before the kill), so the bag has a status after the restart
+        wait_for(lambda: counting(n_diag) >= 2, 30.0, spin, 'restarted kinematics reporting')
     finally:
         t1 = time.monotonic()
         rcs = stack.stop()
