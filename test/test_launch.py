@@ -12,7 +12,6 @@ import importlib
 import importlib.util
 import os
 import signal
-import subprocess
 import sys
 
 import pytest
@@ -94,26 +93,24 @@ sys.exit(ls.run())
                            'the ament index (colcon build; source install/setup.bash)'
                     if _missing() else 'cmm_ros not installed in the ament index (colcon build '
                     'and source install/setup.bash)')
-def test_launch_really_launches_the_stack(probe) -> None:
+def test_launch_really_launches_the_stack(probe, tmp_path) -> None:
+    from _faults import Proc
     from conftest import wait_for
     node, spin = probe
     share = _installed_share()
-    proc = subprocess.Popen([sys.executable, '-c', _LAUNCH,
-                             os.path.join(share, 'launch', 'cmm.launch.py')],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ))
+    proc = Proc([sys.executable, '-c', _LAUNCH, os.path.join(share, 'launch', 'cmm.launch.py')],
+                tmp_path / 'launch.log')
     try:
         topics = ('/joint_states', '/probe/pose', '/target/accepted', '/viz/machine',
                   '/viz/probe')
 
+        # a precondition only (the nodes are up, so Ctrl-C meets their handlers); the
+        # truth is the clean exit, which no message has to reach this probe for
         def up() -> bool:
             return all(node.count_publishers(t) >= 1 for t in topics)
         wait_for(up, 60.0, spin, f'publishers of {topics}')
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-    assert proc.returncode == 0, out
+        rc = proc.stop(signal.SIGINT, timeout=30.0)     # SIGKILL (rc -9) if it hangs
+    out = proc.output()
+    assert rc == 0, out
     assert 'FATAL' not in out and 'Traceback' not in out, out
