@@ -340,10 +340,7 @@ class Stack:
         self.procs['kinematics'] = node_proc('kinematics_node', tmp, *self.KINEMATICS_ARGS,
                                              tag='kinematics_1')
         self.procs['guard'] = node_proc('workspace_guard_node', tmp)
-        self.procs['interferometer'] = node_proc(
-            'interferometer_node', tmp, '-p', f'rate_hz:={float(rate_hz)}',
-            '-p', 'simulator.true_geometry:=nominal', '-p', 'wait_for_subscribers:=2',
-            *sim_args)
+        self.procs['interferometer'] = driver_proc(tmp, *sim_args, rate_hz=rate_hz, readers=2)
         self.verdicts = listen(probe, PointStamped, 'target/accepted', 100)
         try:
             wait_for(self.verdicts.matched, 60.0, spin, 'the guard matched')
