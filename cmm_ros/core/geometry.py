@@ -238,11 +238,7 @@ class Geometry:
         Unknown keys raise :class:`GeometryError` so that typos are not ignored.
         """
         base = base if base is not None else Geometry()
-        known = set(base.to_dict())
-        unknown = set(data) - known
-        if unknown:
-            raise GeometryError(
-                f'unknown geometry key(s) {sorted(unknown)}; expected some of {sorted(known)}')
+        _refuse_unknown_keys(data, base.to_dict(), 'geometry')
         return replace(base, **dict(data), name=name if name is not None else base.name)
 
 
@@ -335,12 +331,16 @@ class Tolerances:
     def from_dict(cls, data: Mapping[str, Any], *, base: Tolerances | None = None) -> Tolerances:
         """Build from a mapping of the keys of :meth:`to_dict` (missing keys from ``base``)."""
         base = base if base is not None else Tolerances()
-        known = set(base.to_dict())
-        unknown = set(data) - known
-        if unknown:
-            raise GeometryError(
-                f'unknown tolerance key(s) {sorted(unknown)}; expected some of {sorted(known)}')
+        _refuse_unknown_keys(data, base.to_dict(), 'tolerance')
         return replace(base, **dict(data))
+
+
+def _refuse_unknown_keys(data: Mapping[str, Any], known: Mapping[str, Any], what: str) -> None:
+    """GeometryError naming the keys of ``data`` that ``known`` lacks (typos are not ignored)."""
+    unknown = set(data) - set(known)
+    if unknown:
+        raise GeometryError(
+            f'unknown {what} key(s) {sorted(unknown)}; expected some of {sorted(known)}')
 
 
 #: Named parameter sets from the source (model.md section 8). ``design`` is the default.

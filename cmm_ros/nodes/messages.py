@@ -83,6 +83,18 @@ def _order(names: tuple[str, ...]) -> tuple[int, int, int] | None:
     return order
 
 
+def _ordered_positions(msg: JointState) -> tuple[tuple[int, int, int], Any]:
+    """(leg order, positions) of a JointState; SampleError ``wrong_names``/``wrong_length``."""
+    order = _order(tuple(msg.name))
+    if order is None:
+        raise SampleError('wrong_names', f'joint names {list(msg.name)!r}, expected '
+                          f'{list(LEG_NAMES)!r}')
+    pos = msg.position
+    if len(pos) != 3:
+        raise SampleError('wrong_length', f'{len(pos)} positions, expected 3')
+    return order, pos
+
+
 def legs_from_joint_state(msg: JointState) -> tuple[NDArray[np.float64], int]:
     """Leg readings (3,) m in leg_1..3 order and the stamp (ns) of a JointState.
 
@@ -92,14 +104,7 @@ def legs_from_joint_state(msg: JointState) -> tuple[NDArray[np.float64], int]:
         ``wrong_names`` (names not a permutation of leg_1..3), ``wrong_length``
         (position not 3 values) or ``non_finite``.
     """
-    names = tuple(msg.name)
-    order = _order(names)
-    if order is None:
-        raise SampleError('wrong_names', f'joint names {list(names)!r}, expected '
-                          f'{list(LEG_NAMES)!r}')
-    pos = msg.position
-    if len(pos) != 3:
-        raise SampleError('wrong_length', f'{len(pos)} positions, expected 3')
+    order, pos = _ordered_positions(msg)
     p0, p1, p2 = pos[order[0]], pos[order[1]], pos[order[2]]
     if not (math.isfinite(p0) and math.isfinite(p1) and math.isfinite(p2)):
         raise SampleError('non_finite', f'positions {[p0, p1, p2]!r}')
@@ -117,13 +122,7 @@ def legs_tuple_from_joint_state(msg: JointState) -> tuple[float, float, float, i
     SampleError
         ``wrong_names`` or ``wrong_length``.
     """
-    order = _order(tuple(msg.name))
-    if order is None:
-        raise SampleError('wrong_names', f'joint names {list(msg.name)!r}, expected '
-                          f'{list(LEG_NAMES)!r}')
-    pos = msg.position
-    if len(pos) != 3:
-        raise SampleError('wrong_length', f'{len(pos)} positions, expected 3')
+    order, pos = _ordered_positions(msg)
     st = msg.header.stamp
     return (float(pos[order[0]]), float(pos[order[1]]), float(pos[order[2]]),
             st.sec * NS_PER_S + st.nanosec)
