@@ -97,6 +97,8 @@ def test_sigstop_of_the_recorder_loss_counted_exactly(probe, tmp_path) -> None:
           f'gap {largest}); recorder counted {counted}, exit {rc}, record '
           f'{meta["complete"]} lost_total {meta["lost_total"]}')
     assert truth > 500, 'the stop must have cost samples (publisher keeps 1000)'
+    # and the recorder resumed after SIGCONT: the stop explains the whole loss
+    assert truth < (STOP_S + 1.0) * 1000, 'more lost than the stop can explain'
     assert counted == truth
     assert meta['complete'] == 'false' and int(meta['lost_total']) == truth
     assert rc == 1 and 'partial' in out

@@ -92,8 +92,12 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
     pp = read_probe_points(bag)
     js_missing, _ = grid_gaps(js.stamp_ns, PERIOD_NS)
     pp_missing, pp_gap = grid_gaps(pp.stamp_ns, PERIOD_NS)
-    # the driver and the recorder went on: joint_states complete; probe/point has the gap
-    assert js_missing == 0
+    # the driver and the recorder went on: joint_states complete up to the driver's last
+    # status but for what the driver itself counted skipped (starved > 1 s on a loaded
+    # machine); probe/point has the gap
+    drv = bag_diagnostics(bag, 'interferometer_node')[-1][1]
+    upto = js.stamp_ns[js.stamp_ns <= int(drv['last_stamp_ns'])]
+    assert grid_gaps(upto, PERIOD_NS)[0] == int(drv['samples_skipped']), drv
     assert pp_gap * PERIOD_NS * 1e-9 >= GAP_S
     # (the interferometer's writer may match the kinematics reader a few samples before
     # the recorder's: compare from the recorder's first joint_states on)

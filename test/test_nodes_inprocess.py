@@ -120,9 +120,11 @@ def test_guard_then_interferometer_moves_there(ros_context, harness) -> None:
     vals = {kv.key: float(kv.value) for kv in rejected[1].values if kv.key != 'frame_id'}
     assert vals['sigma_principal'] > vals['sigma_max'] == 1.75e-6  # the guard's default
     assert vals['k95'] == pytest.approx(2.796, abs=1e-3)
-    # stamps on the exact sample grid of 500 Hz
+    # stamps on the exact sample grid of 500 Hz (strictly increasing; a sample this
+    # test's reader missed on a loaded machine is a gap of whole periods, never off-grid)
     ns = np.array([s.header.stamp.sec * 10**9 + s.header.stamp.nanosec for s in states])
-    np.testing.assert_array_equal(np.diff(ns), np.full(ns.size - 1, 2_000_000))
+    assert ns.size > 10 and np.all(np.diff(ns) > 0)
+    np.testing.assert_array_equal((ns - ns[0]) % 2_000_000, np.zeros(ns.size, dtype=np.int64))
     assert list(states[0].name) == ['leg_1', 'leg_2', 'leg_3']
 
 

@@ -173,6 +173,9 @@ class InterferometerNode(Node):
         if self.block_size:  # whole blocks, about one second of them
             self._max_burst = self.block_size * max(1, self._max_burst // self.block_size)
         self.samples_skipped = 0
+        #: Stamp (ns) of the last sample published; every period up to it is published
+        #: or counted in samples_skipped (0 before the first).
+        self.last_stamp_ns = 0
         self.samples_invalid = 0
         self.targets = 0
         self.targets_ignored = 0
@@ -285,7 +288,9 @@ class InterferometerNode(Node):
         """Indices and stamps (ns) of the next ``n`` samples; advances the sample counter."""
         k = np.arange(self._next_k, self._next_k + n)
         self._next_k += n
-        return k, self._t0_ns + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
+        stamps = self._t0_ns + np.round(k * (1e9 / self.rate_hz)).astype(np.int64)
+        self.last_stamp_ns = int(stamps[-1])
+        return k, stamps
 
     def _tick(self) -> None:
         n = self._due()
@@ -356,6 +361,7 @@ class InterferometerNode(Node):
             'samples_published': self.diagnostics.count,
             'samples_invalid': self.samples_invalid,
             'samples_skipped': self.samples_skipped,
+            'last_stamp_ns': self.last_stamp_ns,
             'block_size': self.block_size,
             'blocks_published': self.blocks_published,
             'beam_interruptions': m.interruptions,
