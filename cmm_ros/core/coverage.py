@@ -35,6 +35,7 @@ from .arrays import FloatArray
 from .errormodel import K95_3D, KinematicsModel
 from .geometry import Geometry, Tolerances
 from .kinematics import physical_lengths
+from .layout import FRAME_ANGLES, FRAME_RADII, N_PARAMS, PLATFORM_ANGLES, PLATFORM_RADII
 
 __all__ = [
     'K95_3D',
@@ -128,7 +129,7 @@ def draw_deviations(tolerances: Tolerances, n: int, rng: np.random.Generator) ->
     """
     if n < 1:
         raise ValueError(f'number of machines must be >= 1, got {n!r}')
-    return rng.uniform(-1.0, 1.0, (int(n), 15)) * tolerances.eps
+    return rng.uniform(-1.0, 1.0, (int(n), N_PARAMS)) * tolerances.eps
 
 
 def machine_offsets(nominal: Geometry, deviations: Any) -> tuple[FloatArray, FloatArray,
@@ -146,12 +147,12 @@ def machine_offsets(nominal: Geometry, deviations: Any) -> tuple[FloatArray, Flo
     a, b, o : (N, 3) float arrays, m
     """
     d = np.asarray(deviations, dtype=float)
-    if d.ndim != 2 or d.shape[1] != 15:
+    if d.ndim != 2 or d.shape[1] != N_PARAMS:
         raise ValueError(f'deviations must have shape (N, 15), got {d.shape}')
-    rp = np.asarray(nominal.platform_radius) + d[:, 3:6]
-    rf = np.asarray(nominal.frame_radius) + d[:, 6:9]
-    thp = np.asarray(nominal.platform_angle) + d[:, 9:12]
-    thf = np.asarray(nominal.frame_angle) + d[:, 12:15]
+    rp = np.asarray(nominal.platform_radius) + d[:, PLATFORM_RADII]
+    rf = np.asarray(nominal.frame_radius) + d[:, FRAME_RADII]
+    thp = np.asarray(nominal.platform_angle) + d[:, PLATFORM_ANGLES]
+    thf = np.asarray(nominal.frame_angle) + d[:, FRAME_ANGLES]
     a = rf * np.cos(thf) - rp * np.cos(thp)
     b = rf * np.sin(thf) - rp * np.sin(thp)
     o = np.asarray(nominal.leg_offset) + d[:, 0:3]

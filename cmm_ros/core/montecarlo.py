@@ -18,6 +18,7 @@ from .config import CmmConfig
 from .errormodel import validate_parameter_covariance
 from .geometry import GeometryError
 from .kinematics import as_points, forward_ab, inverse
+from .layout import FRAME_ANGLES, FRAME_RADII, N_PARAMS, PLATFORM_ANGLES, PLATFORM_RADII
 
 __all__ = ['Distribution', 'MonteCarloResult', 'as_generator', 'sample_parameters',
            'propagate', 'run_monte_carlo', 'DEFAULT_TRIALS']
@@ -61,7 +62,7 @@ def sample_parameters(nominal: Any, n: int, rng: np.random.Generator, *,
     (n, 15) float array
     """
     nom = np.asarray(nominal, dtype=float)
-    if nom.shape != (15,):
+    if nom.shape != (N_PARAMS,):
         raise GeometryError(f'nominal parameters must have shape (15,), got {nom.shape}')
     if not isinstance(n, (int, np.integer)) or n <= 0:
         raise ValueError(f'number of trials must be a positive integer, got {n!r}')
@@ -71,17 +72,17 @@ def sample_parameters(nominal: Any, n: int, rng: np.random.Generator, *,
         cov = validate_parameter_covariance(covariance)
         diag = np.diag(cov)
         if np.count_nonzero(cov - np.diag(diag)) == 0:
-            return nom + rng.standard_normal((n, 15)) * np.sqrt(diag)
+            return nom + rng.standard_normal((n, N_PARAMS)) * np.sqrt(diag)
         w, v = np.linalg.eigh(cov)
         factor = v * np.sqrt(np.clip(w, 0.0, None))
-        return nom + rng.standard_normal((n, 15)) @ factor.T
+        return nom + rng.standard_normal((n, N_PARAMS)) @ factor.T
     if distribution == 'uniform':
         if half_width is None:
             raise ValueError("distribution 'uniform' needs half_width")
         hw = np.asarray(half_width, dtype=float)
-        if hw.shape != (15,) or not np.isfinite(hw).all() or (hw < 0).any():
+        if hw.shape != (N_PARAMS,) or not np.isfinite(hw).all() or (hw < 0).any():
             raise GeometryError('half_width must be 15 finite values >= 0')
-        return nom + rng.uniform(-1.0, 1.0, (n, 15)) * hw
+        return nom + rng.uniform(-1.0, 1.0, (n, N_PARAMS)) * hw
     raise ValueError(f"distribution must be 'normal' or 'uniform', got {distribution!r}")
 
 
@@ -101,7 +102,8 @@ def propagate(params: FloatArray, leg_offset: Any = (0.0, 0.0, 0.0)) -> tuple[Fl
     valid : (n,) bool array
     """
     p = np.asarray(params, dtype=float)
-    rp, rf, thp, thf = p[:, 3:6], p[:, 6:9], p[:, 9:12], p[:, 12:15]
+    rp, rf = p[:, PLATFORM_RADII], p[:, FRAME_RADII]
+    thp, thf = p[:, PLATFORM_ANGLES], p[:, FRAME_ANGLES]
     a = rf * np.cos(thf) - rp * np.cos(thp)
     b = rf * np.sin(thf) - rp * np.sin(thp)
     return forward_ab(p[:, :3] + np.asarray(leg_offset, dtype=float), a, b)

@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 from .errormodel import jacobian, leg_jacobian, validate_parameter_covariance
 from .geometry import Geometry
 from .kinematics import forward_ab, physical_lengths
+from .layout import FRAME_ANGLES, FRAME_RADII, N_PARAMS, PLATFORM_ANGLES, PLATFORM_RADII
 
 __all__ = [
     'TaskError',
@@ -98,7 +99,7 @@ def reading_noise_covariance(noise_sigma: float, samples: int = 1) -> FloatArray
     (15, 15) float array, m^2
     """
     _check_noise(noise_sigma, samples)
-    out = np.zeros((15, 15))
+    out = np.zeros((N_PARAMS, N_PARAMS))
     out[[0, 1, 2], [0, 1, 2]] = noise_sigma ** 2 / samples
     return out
 
@@ -557,12 +558,12 @@ def _draw_deviations(lam: FloatArray, machines: int, rng: np.random.Generator,
             raise TaskError("distribution 'uniform' needs a diagonal parameter covariance "
                             "(independent parameters); use 'normal' for a correlated one")
         half = np.sqrt(3.0 * np.diag(lam))
-        return rng.uniform(-1.0, 1.0, (machines, 15)) * half
+        return rng.uniform(-1.0, 1.0, (machines, N_PARAMS)) * half
     if distribution != 'normal':
         raise TaskError(f"distribution must be 'normal' or 'uniform', got {distribution!r}")
     w, v = np.linalg.eigh(lam)                       # PSD square root (rank-deficient ok)
     root = v * np.sqrt(np.clip(w, 0.0, None))
-    return rng.standard_normal((machines, 15)) @ root.T
+    return rng.standard_normal((machines, N_PARAMS)) @ root.T
 
 
 def simulate_task(task: Task, geometry: Geometry, param_cov: Any, *, machines: int,
@@ -617,8 +618,8 @@ def simulate_task(task: Task, geometry: Geometry, param_cov: Any, *, machines: i
     for s in range(0, machines, chunk):
         e = min(s + chunk, machines)
         d = dev[s:e]
-        rp, rf = rp0 + d[:, 3:6], rf0 + d[:, 6:9]
-        tp, tf = tp0 + d[:, 9:12], tf0 + d[:, 12:15]
+        rp, rf = rp0 + d[:, PLATFORM_RADII], rf0 + d[:, FRAME_RADII]
+        tp, tf = tp0 + d[:, PLATFORM_ANGLES], tf0 + d[:, FRAME_ANGLES]
         a = rf * np.cos(tf) - rp * np.cos(tp)                       # (m, 3)
         b = rf * np.sin(tf) - rp * np.sin(tp)
         phys = physical_lengths(x[None], a[:, None, :], b[:, None, :])  # (m, N, 3)
