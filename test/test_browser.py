@@ -70,7 +70,9 @@ def _render(bag: Path, png: Path, want_all: bool, wait: float = 240.0) -> dict[s
                     loaded_at = time.monotonic()  # the bag is open (topic list shown)
                 browser.screenshot(png)
                 counts = colour_pixels(png, PANEL)
-                if want_all and all(v >= 200 for v in counts.values()):
+                # loaded first: the screenshot is taken after the text check, so the
+                # panels can already be drawn while loaded_at is still unset (one CI run)
+                if want_all and loaded_at is not None and all(v >= 200 for v in counts.values()):
                     break
                 if not want_all and loaded_at is not None and time.monotonic() > loaded_at + 8:
                     break
