@@ -163,9 +163,16 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
         pub = matched_publisher(node, PointStamped, 'target/request', command_qos(), spin,
                                 timeout=30.0)                                # keeps 100
         wait_for(lambda: accepted.matched() and rejected.matched(), 30.0, spin, 'guard')
-        request()
-        wait_for(lambda: accepted, 30.0, spin, 'first verdict')
-        before = len(accepted)
+        # our reader matching the guard's writer does not mean its writer matched our
+        # reader (a verdict sent before that is lost: one CI run): warm-up requests, marked
+        # y = 0.005, until one is answered; only the test's own requests count below
+        warm_end = time.monotonic() + 30.0
+        while not accepted and time.monotonic() < warm_end:
+            request(0.005)
+            step_end = time.monotonic() + 0.5
+            while not accepted and time.monotonic() < step_end:
+                spin()
+        assert accepted, 'no verdict from the guard within 30 s of warm-up requests'
         sent = 0
         with sigstopped(guard):
             start = time.monotonic()
@@ -178,7 +185,7 @@ def test_sigstop_of_the_guard_dropped_requests_counted_exactly(probe, tmp_path) 
             sent += 1
         wait_for(lambda: accepted and accepted[-1].point.y == 0.011, 30.0, spin,
                  'the last request answered')
-        answered = len(accepted) - before
+        answered = sum(1 for a in accepted if a.point.y in (0.01, 0.011))
         n_diag = len(diags)
         wait_for(lambda: node_values(diags[n_diag:], 'workspace_guard_node'), 10.0, spin,
                  'a status after the backlog')

@@ -56,6 +56,10 @@ def test_soak_1khz_all_nodes_and_recorder(probe, tmp_path) -> None:
         wait_for(lambda: any(v.key == 'count' and int(v.value) > 0
                              for s in statuses(diags, 'kinematics_node') for v in s.values),
                  60.0, spin, 'kinematics measuring')
+        # every request reaches the guard and the recorder: our writer matched both readers
+        # (a request sent before the recorder's reader matched was missing from the bag)
+        wait_for(lambda: req.get_subscription_count() >= 2, 30.0, spin,
+                 'target/request matched by the guard and the recorder')
         t0 = time.monotonic()
         next_target, next_rss = t0, t0 + 5.0
         while time.monotonic() - t0 < DURATION_S:
@@ -122,7 +126,16 @@ def test_soak_1khz_all_nodes_and_recorder(probe, tmp_path) -> None:
     assert refused == 0
     assert len(want) >= 0.95 * DURATION_S * RATE
     assert counts.get('/target/request', 0) == sent_targets
-    assert counts.get('/target/accepted', 0) + counts.get('/target/rejected', 0) == sent_targets
+    # every verdict is in the bag but those the guard sent before its writer had matched
+    # the recorder's reader (discovery is asymmetric: seen once, the first verdict): the
+    # recorded publication sequence numbers say which, exactly (a fresh writer starts at 1)
+    verdicts = 0
+    for topic in ('/target/accepted', '/target/rejected'):
+        seqs = sorted(m.sequence for m in iter_messages(bag, topic))
+        if seqs:
+            assert seqs == list(range(seqs[0], seqs[-1] + 1)), (topic, seqs)  # no gap
+            verdicts += seqs[-1]           # sent by the guard, 1..last
+    assert verdicts == sent_targets
     # sanity bounds only (a loaded CI machine is slow, not wrong)
     assert lat_pub['p50'] < 1000.0 and lat_pub['p99'] < 5000.0
     for k, v in rss.items():
