@@ -128,6 +128,9 @@ class BagInfo:
     metadata_names: list[str] = field(default_factory=list)
     crc_verified: bool = False
     skipped: list[str] = field(default_factory=list)
+    #: The other metadata records, by name (str -> str each): ``cmm_ros.recording`` (the
+    #: recorder's loss counts), ``cmm_ros.session_results`` (a session's per-target outcomes)
+    records: dict[str, dict[str, str]] = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -418,15 +421,18 @@ def _info_from_summary(p: Path, f: Any) -> BagInfo:
                                        int(stats.channel_message_counts.get(cid, 0)))
     session = rosbag2 = None
     names = []
+    records: dict[str, dict[str, str]] = {}
     for md in reader.iter_metadata():
         names.append(md.name)
         if md.name == SESSION_METADATA_NAME:
             session = _session_from_metadata(md.metadata)
         elif md.name == ROSBAG2_METADATA_NAME:
             rosbag2 = _rosbag2_from_metadata(md.metadata)
+        else:
+            records[md.name] = dict(md.metadata)
     return BagInfo(p, True, header.profile, header.library, topics, int(stats.message_count),
                    int(stats.message_start_time), int(stats.message_end_time),
-                   int(stats.chunk_count), session, rosbag2, None, names)
+                   int(stats.chunk_count), session, rosbag2, None, names, records=records)
 
 
 def _info_from_stream(p: Path, f: Any, limits: Limits = DEFAULT_LIMITS) -> BagInfo:
@@ -439,6 +445,7 @@ def _info_from_stream(p: Path, f: Any, limits: Limits = DEFAULT_LIMITS) -> BagIn
     session = rosbag2 = None
     profile = library = ''
     names = []
+    records: dict[str, dict[str, str]] = {}
     for rec in stream.records():
         if isinstance(rec, Message):
             counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
@@ -454,6 +461,8 @@ def _info_from_stream(p: Path, f: Any, limits: Limits = DEFAULT_LIMITS) -> BagIn
                 session = _session_from_metadata(rec.metadata)
             elif rec.name == ROSBAG2_METADATA_NAME:
                 rosbag2 = _rosbag2_from_metadata(rec.metadata)
+            else:
+                records[rec.name] = dict(rec.metadata)
         elif isinstance(rec, Header):
             profile, library = rec.profile, rec.library
     chunks = stream.chunks
@@ -465,7 +474,7 @@ def _info_from_stream(p: Path, f: Any, limits: Limits = DEFAULT_LIMITS) -> BagIn
         error = f'{len(skipped)} bad chunk(s) skipped'
     return BagInfo(p, stream.complete and error is None, profile, library, topics,
                    sum(counts.values()), start or 0, end or 0, chunks, session, rosbag2,
-                   error, names, True, skipped)
+                   error, names, True, skipped, records)
 
 
 def _norm_topics(topics: Sequence[str] | str | None) -> set[str] | None:

@@ -75,7 +75,8 @@ def _info(args: argparse.Namespace) -> int:
              'crc:       ' + ('every chunk read and verified' if info.crc_verified else
                               'NOT verified (--no-verify: the summary was trusted)'),
              *[f'skipped:   {s}' for s in info.skipped], '',
-             table(['topic', 'type', 'count', 'rate_hz'], rows), '']
+             table(['topic', 'type', 'count', 'rate_hz'], rows), '',
+             *_record_lines(info.records), '']
     if info.session_config is not None:
         lines += ['session configuration (cmm_ros.session):',
                   yaml.safe_dump(info.session_config, sort_keys=False).rstrip()]
@@ -90,9 +91,32 @@ def _info(args: argparse.Namespace) -> int:
         'topics': {t.name: {'type': t.type, 'count': t.count, 'type_hash': t.type_hash,
                             'offered_qos_profiles': t.offered_qos_profiles}
                    for t in info.topics.values()},
-        'session_config': info.session_config}
+        'session_config': info.session_config, 'records': info.records}
     emit(args, '\n'.join(lines), data)
     return 0
+
+
+def _record_lines(records: dict[str, dict[str, str]]) -> list[str]:
+    """The recorder's loss record and the session's per-target outcomes, one line each."""
+    from ..session.report import RESULTS_METADATA_NAME, parse_results_record
+    rec = records.get('cmm_ros.recording')
+    lines = ['recording: no loss record (not written by session_recorder)' if rec is None
+             else 'recording: complete, 0 lost' if rec.get('complete') == 'true'
+             else f'recording: PARTIAL, {rec.get("lost_total", "?")} messages lost: '
+                  + ' '.join((rec.get('yaml') or '').split())]
+    res = records.get(RESULTS_METADATA_NAME)
+    if res is not None:
+        try:
+            rows = parse_results_record(res)
+        except ValueError as exc:
+            lines.append(f'session targets: unreadable record ({exc})')
+        else:
+            counts: dict[str, int] = {}
+            for r in rows:
+                counts[r['status']] = counts.get(r['status'], 0) + 1
+            lines.append(f'session targets: {len(rows)}: '
+                         + ', '.join(f'{v} {k}' for k, v in counts.items()))
+    return lines
 
 
 def _reprocess(args: argparse.Namespace) -> int:

@@ -58,9 +58,11 @@ from ..core.calibration import (
     simulate_probing,
     virtual_machine,
     virtual_setup,
+    window_means,
 )
 from ..core.config import CmmConfig, load_config, read_ros_parameters
 from ..core.geometry import Geometry, preset
+from ..core.kinematics import KinematicsError, forward
 from ..core.simulator import PICOMETRE
 from ..core.yaml_io import read_yaml
 from ._common import (
@@ -133,43 +135,107 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------ bag input
-def probing_data_from_bag(bag: Path, plan: Plan, *, match_tolerance: float = 1e-6
-                          ) -> ProbingData:
-    """The bag adapter: recorded readings + accepted targets -> :class:`ProbingData`.
+#: A dwell whose mean readings put the probe (nominal kinematics) farther than this from
+#: its labelled target is not that target's dwell (the plate pitch is 20 mm; the session
+#: itself counts a target arrived within 20 um): it is not used, and counted.
+LABEL_GATE = 1e-3
 
-    Reads ``/joint_states`` (leg readings) and ``/target/accepted`` with
-    :mod:`cmm_ros.bag.reader`, labels each accepted target with the plan's
-    (placement, sphere) by position (within ``match_tolerance``, m; accepted targets
-    not in the plan are ignored) and averages the settled samples of each dwell
-    (:func:`cmm_ros.core.calibration.dwell_means`). Windows use the recorder's
-    receive times (one clock for both topics). The accepted target positions are used
-    only as labels, never as measurements.
+
+def probing_data_from_bag(bag: Path, plan: Plan, *, match_tolerance: float = 1e-6,
+                          geometry: Geometry | None = None) -> ProbingData:
+    """The bag adapter: recorded readings + measured targets -> :class:`ProbingData`.
+
+    A session bag holds its per-target outcomes (``cmm_ros.session_results``,
+    :func:`cmm_ros.session.report.results_record`): each measured target's dwell window
+    on the sample clock. Its readings are the ``/joint_states`` samples stamped in that
+    window (:func:`cmm_ros.core.calibration.window_means`); a target that was accepted but
+    never measured (not arrived, the time limit) is not used, and counted. A bag without
+    that record (older recordings) falls back to ``/target/accepted`` receive times and
+    the settled tail of each window (:func:`cmm_ros.core.calibration.dwell_means`).
+
+    Each target is labelled with the plan's (placement, sphere) by position (within
+    ``match_tolerance``, m; targets not in the plan are not used). With ``geometry``, a
+    dwell whose nominal forward kinematics lies farther than :data:`LABEL_GATE` from its
+    label is not used either (it was not at that sphere). Target positions are labels and
+    that check only, never measurements. ``truth`` counts what was and was not used.
     """
-    from ..bag.reader import BagReadError, read_joint_states, read_probe_points
+    from ..bag.reader import BagReadError, bag_info, read_joint_states, read_probe_points
+    from ..session.report import RESULTS_METADATA_NAME, parse_results_record
     try:
+        info = bag_info(bag)
         js = read_joint_states(bag, '/joint_states')
-        tg = read_probe_points(bag, '/target/accepted')
+        record = info.records.get(RESULTS_METADATA_NAME)
+        tg = None if record is not None else read_probe_points(bag, '/target/accepted')
     except BagReadError as exc:
         raise CliError(str(exc)) from exc
     except (KeyError, ValueError) as exc:
         raise CliError(f'{bag}: cannot read joint_states/target/accepted: {exc}') from exc
-    if tg.point.shape[0] == 0 or js.position.shape[0] == 0:
-        raise CliError(f'{bag}: no accepted targets ({tg.point.shape[0]}) or readings '
-                       f'({js.position.shape[0]}) recorded')
-    d = np.linalg.norm(tg.point[:, None, :] - plan.points[None, :, :], axis=2)
+    if js.position.shape[0] == 0:
+        raise CliError(f'{bag}: no joint_states readings recorded')
+    counts: dict[str, int] = {}
+    if record is not None:
+        try:
+            rows = parse_results_record(record)
+        except ValueError as exc:
+            raise CliError(f'{bag}: {exc}') from exc
+        for r in rows:
+            counts[r['status']] = counts.get(r['status'], 0) + 1
+        rows = [r for r in rows if r['status'] == 'accepted' and r['window_ns'] is not None]
+        if not rows:
+            raise CliError(f'{bag}: the session measured none of its {sum(counts.values())} '
+                           f'targets ({counts})')
+        points = np.array([r['point'] for r in rows], dtype=float)
+        means, sigma, _ = window_means(js.stamp_ns, js.position,
+                                       [r['window_ns'] for r in rows])
+        windows = 'the session record (cmm_ros.session_results)'
+    else:
+        assert tg is not None
+        if tg.point.shape[0] == 0:
+            raise CliError(f'{bag}: no accepted targets recorded')
+        points = tg.point
+        counts['accepted'] = int(points.shape[0])
+        means, sigma, _ok = dwell_means(np.asarray(js.log_time_ns) * 1e-9, js.position,
+                                        np.asarray(tg.log_time_ns) * 1e-9)
+        windows = 'target/accepted receive times (no session record)'
+    d = np.linalg.norm(points[:, None, :] - plan.points[None, :, :], axis=2)
     nearest = np.argmin(d, axis=1)
     labelled = (d[np.arange(d.shape[0]), nearest] <= match_tolerance) \
         & (plan.pose_index[nearest] >= 0)
-    means, sigma, ok = dwell_means(np.asarray(js.log_time_ns) * 1e-9, js.position,
-                                   np.asarray(tg.log_time_ns) * 1e-9)
-    use = labelled & ok
+    settled = np.all(np.isfinite(means), axis=1)
+    at_label = np.ones_like(settled)
+    if geometry is not None:
+        at_label[settled] = [_near_label(m, x, geometry)
+                             for m, x in zip(means[settled], points[settled], strict=True)]
+    use = labelled & settled & at_label
+    truth = {'windows': windows, 'targets': counts, 'measured': int(points.shape[0]),
+             'used': int(np.count_nonzero(use)),
+             'not_in_plan': int(np.count_nonzero(~labelled)),
+             'not_settled': int(np.count_nonzero(labelled & ~settled)),
+             'not_at_label': int(np.count_nonzero(labelled & settled & ~at_label))}
     if not np.any(use):
-        raise CliError(f'{bag}: none of the {tg.point.shape[0]} accepted targets matches the '
-                       f'plan {plan.name!r} with a settled dwell')
+        raise CliError(f'{bag}: none of the {points.shape[0]} measured targets matches the '
+                       f'plan {plan.name!r} with a settled dwell ({truth})')
     idx = nearest[use]
     return ProbingData(means[use], sigma[use], plan.pose_index[idx], plan.sphere_index[idx],
-                       f'bag {bag}', {'skipped': int(np.count_nonzero(~use)),
-                                      'accepted': int(tg.point.shape[0])})
+                       f'bag {bag}', truth)
+
+
+def _near_label(legs: Any, label: Any, geometry: Geometry) -> bool:
+    """The nominal forward kinematics of ``legs`` (3,) m is within LABEL_GATE of ``label``."""
+    try:
+        return bool(np.linalg.norm(forward(legs, geometry) - label) <= LABEL_GATE)
+    except KinematicsError:  # lengths no platform position has: not at any sphere
+        return False
+
+
+def bag_use_text(truth: dict[str, Any]) -> str:
+    """One line: what of a bag's targets the calibration used, and why not the others."""
+    why = [f'{truth[k]} {k.replace("_", " ")}' for k in ('not_in_plan', 'not_settled',
+                                                         'not_at_label') if truth.get(k)]
+    outcomes = ', '.join(f'{v} {k}' for k, v in truth.get('targets', {}).items())
+    return (f'bag: {outcomes}; {truth["used"]} of {truth["measured"]} measured targets used'
+            + (f' (not used: {", ".join(why)})' if why else '')
+            + f'; windows from {truth["windows"]}')
 
 
 def _bag_session(bag: Path) -> dict[str, Any]:
@@ -266,7 +332,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     else:
         plan = load_plan(args.plan) if args.plan is not None \
             else _plan_from_session(_bag_session(args.bag), args.bag)
-        data = probing_data_from_bag(args.bag, plan)
+        data = probing_data_from_bag(args.bag, plan, geometry=cfg.geometry)
         session = _bag_session(args.bag)
         extra['bag'] = {'path': str(args.bag), **data.truth,
                         'simulator': session.get('simulator')}
@@ -295,9 +361,11 @@ def _calibrate(args: argparse.Namespace) -> int:
         files = {'parameters': str(args.out), 'covariance': str(cov)}
     if args.plot is not None:
         _plot_calibration(result, args.plot)
-    emit(args, _calibration_text(result, validation, files,
-                                 None if true is None else machine_vector(true)),
-         {**result.summary(), **extra, 'files': files})
+    text = _calibration_text(result, validation, files,
+                             None if true is None else machine_vector(true))
+    if args.bag is not None:
+        text = bag_use_text(data.truth) + '\n' + text
+    emit(args, text, {**result.summary(), **extra, 'files': files})
     return 0
 
 

@@ -100,8 +100,9 @@ def _calibrate(cal_bag: Path, plan: Any, art: Any, cfg: Any, true: Any, seed: in
     """Step 3: ``cmm calibrate`` of the recording; the calibrated configuration."""
     from ..core.calibration import CalibrationError, identify
     from ..core.config import load_config
-    from .calibrate import probing_data_from_bag, write_calibration
-    data = probing_data_from_bag(cal_bag, plan)
+    from .calibrate import bag_use_text, probing_data_from_bag, write_calibration
+    data = probing_data_from_bag(cal_bag, plan, geometry=cfg.geometry)
+    log(f'    {bag_use_text(data.truth)}')
     try:
         result = identify(data, art, cfg.geometry, prior=cfg.parameter_covariance)
     except CalibrationError as exc:

@@ -86,6 +86,7 @@ __all__ = [
     'predict_readings',
     'simulate_probing',
     'dwell_means',
+    'window_means',
     'identify',
     'prior_machine_covariance',
     'singular_value_report',
@@ -330,11 +331,60 @@ def dwell_means(stamps: Any, legs: Any, target_stamps: Any, *, settle_tolerance:
         tail = win[far[-1] + 1:] if far.size else win
         if tail.shape[0] < min_samples:
             continue
-        means[k] = tail.mean(axis=0)
-        sigma[k] = np.maximum(tail.std(axis=0, ddof=1) / math.sqrt(tail.shape[0]),
-                              PICOMETRE / math.sqrt(12.0 * tail.shape[0]))
+        means[k], sigma[k] = _mean_and_sigma(tail)
         ok[k] = True
     return means, sigma, ok
+
+
+def _mean_and_sigma(win: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Mean (3,) of a dwell's readings (n, 3) and its standard uncertainty (3,), m."""
+    n = win.shape[0]
+    return win.mean(axis=0), np.maximum(win.std(axis=0, ddof=1) / math.sqrt(n),
+                                        PICOMETRE / math.sqrt(12.0 * n))
+
+
+def window_means(stamps_ns: Any, legs: Any, windows_ns: Any, *, min_samples: int = 10
+                 ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+    """Mean readings over known dwell windows (a recorded session's own windows).
+
+    Parameters
+    ----------
+    stamps_ns : (S,) array_like of int, ns
+        Sample stamps of the readings (``joint_states`` header stamps), any order.
+    legs : (S, 3) array_like, m
+        Interferometer readings.
+    windows_ns : (K, 2) array_like of int, ns
+        [first, last] of each dwell on the same clock (inclusive).
+    min_samples : int
+        Fewer finite readings than this in a window: that row is NaN.
+
+    Returns
+    -------
+    means : (K, 3) float array, m
+    sigma : (K, 3) float array, m
+        Standard uncertainty of each mean.
+    counts : (K,) int array
+        Finite readings found in each window.
+    """
+    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+    x = np.asarray(legs, dtype=float)
+    w = np.asarray(windows_ns, dtype=np.int64).reshape(-1, 2)
+    if x.shape != (t.size, 3):
+        raise CalibrationError(f'legs must have shape ({t.size}, 3), got {x.shape}')
+    order = np.argsort(t, kind='stable')
+    t, x = t[order], x[order]
+    lo = np.searchsorted(t, w[:, 0], side='left')
+    hi = np.searchsorted(t, w[:, 1], side='right')
+    means = np.full((w.shape[0], 3), np.nan)
+    sigma = np.full((w.shape[0], 3), np.nan)
+    counts = np.zeros(w.shape[0], dtype=np.int64)
+    for k in range(w.shape[0]):
+        win = x[lo[k]:hi[k]]
+        win = win[np.all(np.isfinite(win), axis=1)]
+        counts[k] = win.shape[0]
+        if win.shape[0] >= max(min_samples, 2):
+            means[k], sigma[k] = _mean_and_sigma(win)
+    return means, sigma, counts
 
 
 # --------------------------------------------------------------------- the model

@@ -230,6 +230,7 @@ class SessionRecorder(Node):
         #: Loss per fully qualified topic, from the publishers' sequence numbers.
         self.gaps: dict[str, SequenceGaps] = {}
         self._closed = False
+        self._records: dict[str, dict[str, str]] = {}
         #: Why recording stopped early (disk full, I/O error), else None.
         self.error: str | None = None
         for full, type_name in resolved.items():
@@ -365,6 +366,27 @@ class SessionRecorder(Node):
                 'lost_total': str(sum(lost.values())),
                 'yaml': yaml.safe_dump(per_topic, sort_keys=True)}
 
+    def add_record(self, name: str, record: Mapping[str, str]) -> None:
+        """One more MCAP metadata record, written when the file is closed.
+
+        For what the recording's owner knows only at its end (the session's per-target
+        outcomes). Checked now (:meth:`BagWriter.add_metadata` rules): a bad record is
+        refused here, not lost at close.
+
+        Raises
+        ------
+        BagWriteError
+            The file is closed, or ``name`` / ``record`` would be refused by the writer.
+        """
+        if self._closed:
+            raise BagWriteError(f'{self.path} is closed: record {name!r} not written')
+        if name in ('cmm_ros.recording',) or not isinstance(name, str) or not name:
+            raise BagWriteError(f'metadata record name {name!r} is reserved or empty')
+        rec = dict(record)
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in rec.items()):
+            raise BagWriteError(f'metadata record {name!r}: keys and values must be str')
+        self._records[name] = rec
+
     def close(self) -> dict[str, int]:
         """Finish the file (index, summary, rosbag2 and loss records); returns the counts."""
         if not self._closed:
@@ -379,6 +401,8 @@ class SessionRecorder(Node):
             self._subs.clear()
             self._takers.clear()
             try:
+                for name, rec in self._records.items():
+                    self.writer.add_metadata(name, rec)
                 self.writer.add_metadata('cmm_ros.recording', self.loss_record())
                 self.writer.close()
             except OSError as exc:

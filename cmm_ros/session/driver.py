@@ -31,7 +31,7 @@ from rclpy.node import Node
 from ..core.config import CmmConfig
 from ..core.geometry import Geometry
 from .plan import Target
-from .report import SessionResult, TargetResult
+from .report import RESULTS_METADATA_NAME, SessionResult, TargetResult, results_record
 from .stack import ExtraNodesFactory, Stack, recorder_factory, session_stack
 
 __all__ = ['TargetState', 'TRANSITIONS', 'SessionDriver', 'run_session']
@@ -195,7 +195,7 @@ class SessionDriver(Node):
         spin_until(lambda: self.poses[-1][0] > last, settle + target.dwell + 2.0)
         pts, cov = self.window(first, last)
         self.advance(i, TargetState.MEASURED)
-        res = TargetResult(target, 'accepted', {}, pts, cov, move_time)
+        res = TargetResult(target, 'accepted', {}, pts, cov, move_time, (first, last))
         log(f'    {len(pts)} samples, error '
             f'{np.linalg.norm(res.error) * 1e6:.3f} um, predicted principal sigma '
             f'{res.principal_sigma * 1e6:.3f} um')
@@ -304,6 +304,11 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         # recorder (bounded), so that every recorded joint_states has its probe outputs
         nodes.interferometer.stop()
         stack.spin_for(0.3)
+        # every target's outcome and dwell window goes into the bag: a consumer of the
+        # recording (cmm calibrate) uses what was measured, not what was merely accepted
+        for node in nodes.extra:
+            if callable(getattr(node, 'add_record', None)):
+                node.add_record(RESULTS_METADATA_NAME, results_record(results))
         refused = dict(nodes.kinematics.diagnostics.rejected)
         samples = nodes.interferometer.diagnostics.count
         true = nodes.interferometer.true_geometry

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -14,7 +16,12 @@ from ..core.errormodel import K95_3D
 from ..core.geometry import Geometry
 from .plan import Target
 
-__all__ = ['TargetResult', 'SessionResult', 'summary_text', 'plot_session']
+__all__ = ['TargetResult', 'SessionResult', 'summary_text', 'plot_session',
+           'RESULTS_METADATA_NAME', 'results_record', 'parse_results_record']
+
+#: The MCAP metadata record of a recorded session's per-target outcomes.
+RESULTS_METADATA_NAME = 'cmm_ros.session_results'
+RESULTS_FORMAT = 'cmm_ros.session_results/1'
 
 FloatArray = NDArray[np.float64]
 
@@ -33,6 +40,9 @@ class TargetResult:
         Measured probe points during the dwell.
     covariance : (3, 3) float array, m^2
         Mean predicted covariance over the dwell (NaN without samples).
+    window_ns : (int, int) or None
+        The dwell window on the sample clock, [first, last] ns (header stamps of
+        ``joint_states`` and of the probe outputs); None when the target was not measured.
     """
 
     target: Target
@@ -41,6 +51,7 @@ class TargetResult:
     points: FloatArray = field(default_factory=lambda: np.empty((0, 3)))
     covariance: FloatArray = field(default_factory=lambda: np.full((3, 3), np.nan))
     move_time: float = math.nan
+    window_ns: tuple[int, int] | None = None
 
     @property
     def accepted(self) -> bool:
@@ -111,6 +122,53 @@ class SessionResult:
     #: The driver's state transitions, in order: (target index, state name), see
     #: :class:`cmm_ros.session.driver.TargetState`.
     history: list[tuple[int, str]] = field(default_factory=list)
+
+
+def results_record(results: Sequence[TargetResult]) -> dict[str, str]:
+    """The :data:`RESULTS_METADATA_NAME` record of a session (MCAP metadata is str -> str).
+
+    One entry per target of the plan, in order: ``name``, ``point`` (m), ``status``
+    (:attr:`TargetResult.status`), ``samples`` (probe points in the dwell) and
+    ``window_ns`` ([first, last] on the sample clock, or null). A bag's consumer (``cmm
+    calibrate``) thus knows which accepted targets were measured, and where, instead of
+    guessing it from the readings.
+    """
+    import yaml
+    rows = [{'name': r.target.name, 'point': [float(v) for v in r.target.point],
+             'status': r.status, 'samples': int(len(r.points)),
+             'window_ns': None if r.window_ns is None else [int(r.window_ns[0]),
+                                                            int(r.window_ns[1])]}
+            for r in results]
+    return {'format': RESULTS_FORMAT, 'yaml': yaml.safe_dump(rows, sort_keys=False)}
+
+
+def parse_results_record(record: Mapping[str, str]) -> list[dict[str, Any]]:
+    """The rows of a :func:`results_record`; ValueError for a record it did not write."""
+    import yaml
+    if record.get('format') != RESULTS_FORMAT:
+        raise ValueError(f'{RESULTS_METADATA_NAME}: format {record.get("format")!r}, '
+                         f'expected {RESULTS_FORMAT!r}')
+    try:
+        rows = yaml.safe_load(record.get('yaml', ''))
+    except yaml.YAMLError as exc:
+        raise ValueError(f'{RESULTS_METADATA_NAME}: not YAML: {exc}') from exc
+    if not isinstance(rows, list):
+        raise ValueError(f'{RESULTS_METADATA_NAME}: expected a list of targets')
+    out = []
+    for k, row in enumerate(rows):
+        try:
+            point = [float(v) for v in row['point']]
+            win = row.get('window_ns')
+            window = None if win is None else (int(win[0]), int(win[1]))
+            if len(point) != 3 or not np.all(np.isfinite(point)) or (
+                    window is not None and window[1] < window[0]):
+                raise ValueError('bad point or window')
+            out.append({'name': str(row['name']), 'point': point,
+                        'status': str(row['status']), 'samples': int(row['samples']),
+                        'window_ns': window})
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            raise ValueError(f'{RESULTS_METADATA_NAME}: target {k}: {exc}') from exc
+    return out
 
 
 def summary_text(session: SessionResult) -> str:
