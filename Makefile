@@ -32,7 +32,7 @@ $(STAMP): requirements-jazzy.txt requirements-test.txt setup.py setup.cfg packag
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/cmm demo
+	$(BIN)/cmm demo --overwrite
 
 test: $(STAMP)
 	$(BIN)/ruff check .

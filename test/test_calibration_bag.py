@@ -169,3 +169,17 @@ def test_recorded_session_carries_its_outcomes_and_calibrate_uses_them(tmp_path)
     for k, r in enumerate(measured):
         assert len(r.points) > 0
         np.testing.assert_allclose(forward(data.readings[k], cfg.geometry), r.mean, atol=1e-8)
+
+
+def test_demo_refuses_an_earlier_run_before_it_starts(tmp_path, capsys):
+    """``cmm demo`` into a directory of an earlier run: exit 2 naming the files and the
+    flag, before any node is up (it used to start the stack, then fail on the bag);
+    ``make demo`` passes ``--overwrite`` (running it twice works)."""
+    from cmm_ros.cli import main
+    (tmp_path / 'session.mcap').write_bytes(b'old')
+    (tmp_path / 'calibrated.yaml').write_text('old')
+    assert main(['demo', '--out', str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert 'session.mcap' in err and 'calibrated.yaml' in err and '--overwrite' in err
+    assert (tmp_path / 'session.mcap').read_bytes() == b'old'
+    assert 'cmm demo --overwrite' in (Path(__file__).parents[1] / 'Makefile').read_text()

@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_simulation_arguments(p, seed='virtual machine and noise seed (default 0)', artifact='')
     p.add_argument('--out', type=Path, default=Path('out/demo'), metavar='DIR',
                    help='recordings, calibrated.yaml and plots (default out/demo)')
+    p.add_argument('--overwrite', action='store_true',
+                   help="replace the outputs of an earlier run in --out (make demo passes it: "
+                        "out/demo is the demo's own directory)")
     p.add_argument('--dwell', type=float, default=0.3,
                    help='dwell per target of the scripted sessions, s (default 0.3)')
     p.add_argument('--cal-dwell', type=float, default=0.05,
@@ -188,7 +191,7 @@ def _demo(args: argparse.Namespace) -> int:
     except ArtifactError as exc:
         raise CliError(str(exc)) from exc
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    _prepare_out(out, args.overwrite)
     log = (lambda s: None) if args.json else print
     t_start = time.monotonic()
     seed = args.seed
@@ -239,6 +242,25 @@ def _demo(args: argparse.Namespace) -> int:
     emit(args, '\n'.join(lines), data_out)
     ok = all(r.as_expected for r in before.results) and n_ok == len(targets)
     return 0 if ok else 1
+
+
+#: What a run writes into --out.
+OUTPUTS = ('session.mcap', 'session.png', 'calibration.mcap', 'calibrated.yaml',
+           'calibrated.covariance.yaml', 'verification.png')
+
+
+def _prepare_out(out: Path, overwrite: bool) -> None:
+    """Refuse (before anything runs) or, with ``overwrite``, remove an earlier run's outputs."""
+    if out.exists() and not out.is_dir():
+        raise CliError(f'--out {out} exists and is not a directory')
+    old = [out / name for name in OUTPUTS if (out / name).exists() or (out / name).is_symlink()]
+    if old and not overwrite:
+        names = ', '.join(p.name for p in old)
+        raise CliError(f'{out} holds the outputs of an earlier run ({names}); pass '
+                       '--overwrite to replace them, or another --out')
+    for path in old:
+        path.unlink()
+    out.mkdir(parents=True, exist_ok=True)
 
 
 def _json(r: Any) -> dict[str, Any]:
