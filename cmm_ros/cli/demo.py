@@ -68,6 +68,13 @@ def _check_args(args: argparse.Namespace) -> None:
             raise CliError(f'--{name.replace("_", "-")} must be in (0, 60], got {v!r}')
 
 
+#: Bound on the calibration session, s: a safety bound, not a speed target. 125 spheres
+#: take ~30 s on an idle fast machine, 120 s were not enough on a slow one (2026-12-17:
+#: ~1 s per sphere, per-callback latency 4x the documented one), and a sphere left
+#: unprobed fails the demo.
+CAL_TIME_LIMIT = 300.0
+
+
 def _calibration_session(args: argparse.Namespace, cfg: Any, art: Any, true: Any,
                          cal_bag: Path, log: Any) -> tuple[Any, list[Any], Any, int]:
     """Step 2: the ball plate probed on the machine: (plan, targets, session, probed)."""
@@ -91,7 +98,7 @@ def _calibration_session(args: argparse.Namespace, cfg: Any, art: Any, true: Any
     # the guard's limit is opened for the uncalibrated machine: the plate spans the
     # whole envelope (docs/calibration.md)
     cal = run_session(targets, cfg, seed=seed, rate_hz=1000.0, max_speed=args.cal_speed,
-                      sigma_max=1e-5, time_limit=120.0, record=cal_bag, log=quiet,
+                      sigma_max=1e-5, time_limit=CAL_TIME_LIMIT, record=cal_bag, log=quiet,
                       true_geometry=true)
     n_ok = sum(r.accepted and len(r.points) > 0 for r in cal.results)
     log(f'    {n_ok} of {len(targets)} spheres probed, {cal.wall_time:.1f} s')
