@@ -13,6 +13,7 @@ from conftest import REPO, wait_for
 from cmm_ros.bag.reader import bag_info, read_joint_states, read_probe_points
 from cmm_ros.bag.reprocess import reprocess_bag
 from cmm_ros.core.config import CmmConfig
+from cmm_ros.session.report import RESULTS_METADATA_NAME, parse_results_record
 
 SAMPLE = REPO / 'bags' / 'sample.mcap'
 TYPES = {
@@ -44,6 +45,12 @@ def test_sample_bag_is_small_complete_and_has_the_stack_topics():
     # kinematics settings that make cmm reprocess exact
     assert counts['/tf_static'] == 1 and counts['/viz/machine'] > 5
     assert info.session_config['kinematics']['noise_sigma'] == 1e-9
+    # what the recorder lost (nothing) and what became of each target, in the bag itself
+    assert info.records['cmm_ros.recording']['complete'] == 'true'
+    rows = parse_results_record(info.records[RESULTS_METADATA_NAME])
+    assert len(rows) == counts['/target/request']
+    assert sum(r['status'] == 'accepted' for r in rows) == counts['/target/accepted']
+    assert all((r['window_ns'] is None) == (r['status'] != 'accepted') for r in rows)
 
 
 def test_independent_readers_agree_with_ours():
