@@ -35,3 +35,33 @@ def test_add_metadata_after_close_is_refused(tmp_path) -> None:
     w.close()
     with pytest.raises(BagWriteError, match='already closed'):
         w.add_metadata('x', {'a': 'b'})
+
+
+def test_bag_info_shows_loss_late_streams_and_target_outcomes(tmp_path, capsys) -> None:
+    """What the records say is where a user looks: `cmm bag info` (text and --json), and
+    `bag_info().records` for both readers (summary and stream)."""
+    import yaml
+
+    from cmm_ros.bag.reader import bag_info
+    from cmm_ros.cli import main
+    per_topic = {'/joint_states': {'lost': 7, 'gaps': 1, 'largest_gap': 7, 'received': 93,
+                                   'publishers': 1, 'unnumbered': 0, 'before_first': 0},
+                 '/probe/point': {'lost': 0, 'gaps': 0, 'largest_gap': 0, 'received': 50,
+                                  'publishers': 2, 'unnumbered': 0, 'before_first': 83}}
+    results = ('- {name: a, point: [0, 0, 0.4], status: accepted, samples: 3, '
+               'window_ns: [1, 2]}\n- {name: b, point: [0, 0, 0.6], status: unreachable, '
+               'samples: 0, window_ns: null}\n')
+    path = tmp_path / 'rec.mcap'
+    with BagWriter(path) as w:
+        w.add_metadata('cmm_ros.recording', {'format': 'cmm_ros.recording/1',
+                                             'complete': 'false', 'lost_total': '7',
+                                             'yaml': yaml.safe_dump(per_topic)})
+        w.add_metadata('cmm_ros.session_results',
+                       {'format': 'cmm_ros.session_results/1', 'yaml': results})
+    for recover in (False, True):
+        assert bag_info(path, recover=recover).records['cmm_ros.recording']['lost_total'] == '7'
+    assert main(['bag', 'info', str(path)]) == 0
+    out = capsys.readouterr().out
+    assert 'recording: PARTIAL, 7 messages lost, /joint_states 7' in out
+    assert "begin after their publisher's first message" in out and '/probe/point 83' in out
+    assert 'session targets: 2: 1 accepted, 1 unreachable' in out

@@ -38,6 +38,21 @@ def test_first_number_and_restarted_publisher_are_no_loss() -> None:
     g.update(_info(1))               # the publisher restarted
     g.update(_info(2))
     assert g.lost == 0
+    # ...but the stream did not begin at its first message, and that is said
+    assert g.before_first == 56 and g.summary()['before_first'] == 56
+
+
+def test_a_publisher_joining_late_reports_what_it_sent_before() -> None:
+    gids = {b'a'}
+    g = SequenceGaps(lambda: gids)
+    for s in range(1, 11):
+        g.update(_info(s))
+    assert g.before_first == 0
+    gids = {b'a', b'b'}
+    g.update(_info(84))              # b (a restarted node) matched at its 84th message
+    g.update(_info(11))
+    g.update(_info(85))
+    assert g.lost == 0 and g.before_first == 83 and g.streams == 2
 
 
 def test_two_publishers_told_apart_by_continuity_and_gids() -> None:

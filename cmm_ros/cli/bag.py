@@ -100,10 +100,26 @@ def _record_lines(records: dict[str, dict[str, str]]) -> list[str]:
     """The recorder's loss record and the session's per-target outcomes, one line each."""
     from ..session.report import RESULTS_METADATA_NAME, parse_results_record
     rec = records.get('cmm_ros.recording')
-    lines = ['recording: no loss record (not written by session_recorder)' if rec is None
-             else 'recording: complete, 0 lost' if rec.get('complete') == 'true'
-             else f'recording: PARTIAL, {rec.get("lost_total", "?")} messages lost: '
-                  + ' '.join((rec.get('yaml') or '').split())]
+    if rec is None:
+        lines = ['recording: no loss record (not written by session_recorder)']
+    else:
+        try:
+            per_topic = yaml.safe_load(rec.get('yaml') or '{}') or {}
+        except yaml.YAMLError:
+            per_topic = {}
+        if not isinstance(per_topic, dict):
+            per_topic = {}
+        lost = {t: v.get('lost') for t, v in per_topic.items()
+                if isinstance(v, dict) and v.get('lost')}
+        lines = ['recording: complete, 0 lost' if rec.get('complete') == 'true'
+                 else f'recording: PARTIAL, {rec.get("lost_total", "?")} messages lost'
+                 + ''.join(f', {t} {n}' for t, n in lost.items())]
+        late = {t: v.get('before_first') for t, v in per_topic.items()
+                if isinstance(v, dict) and v.get('before_first')}
+        if late:
+            lines.append('recording: streams that begin after their publisher\'s first '
+                         'message (sent before the first one recorded): '
+                         + ', '.join(f'{t} {n}' for t, n in late.items()))
     res = records.get(RESULTS_METADATA_NAME)
     if res is not None:
         try:

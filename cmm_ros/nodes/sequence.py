@@ -72,6 +72,13 @@ class SequenceGaps:
     unsupported : int
         Messages without a number (taken by an executor without the message info, or
         another rmw): each fills one place of the next jump.
+    before_first : int
+        Messages the publishers had sent before the first one this subscription
+        received (sum over streams of first number - 1). Not a loss of the link: for a
+        recorder started after its publishers it is the part of the stream that came
+        before the recording; for a publisher (re)started while recording it is what
+        went out before the recorder matched it. Either way the stream does not begin
+        at its first message, and this says by how much.
     """
 
     def __init__(self, publishers: Callable[[], Collection[Any]] | None = None,
@@ -89,6 +96,7 @@ class SequenceGaps:
         self.gaps = 0
         self.largest = 0
         self.unsupported = 0
+        self.before_first = 0
         self._pending = 0                   # messages without a number since the last one
 
     @property
@@ -174,6 +182,7 @@ class SequenceGaps:
 
     def _new(self, seq: int, keep: int) -> None:
         self._pending = 0
+        self.before_first += seq - 1
         self._ids += 1
         self._set(self._ids, seq)
         keep = max(1, min(keep, self._max))
@@ -186,7 +195,7 @@ class SequenceGaps:
         """Counters as a dict (for diagnostics and the bag's metadata)."""
         return {'lost': self.lost, 'gaps': self.gaps, 'largest_gap': self.largest,
                 'received': self.received, 'publishers': self.streams,
-                'unnumbered': self.unsupported}
+                'unnumbered': self.unsupported, 'before_first': self.before_first}
 
 
 class StampGrid:
