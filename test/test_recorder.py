@@ -341,3 +341,26 @@ def test_close_records_what_the_queue_holds(ros_context, tmp_path):
         node.destroy_node()
     assert counts['/joint_states'] == 300
     assert bag_info(path).topics['/joint_states'].count == 300
+
+
+def test_add_record_is_written_at_close_and_refused_after(ros_context, tmp_path):
+    """The session's results record: checked when given, written at close, refused (not
+    lost in silence) once the file is closed."""
+    from cmm_ros.bag.reader import bag_info
+    from cmm_ros.bag.writer import BagWriteError
+    path = tmp_path / 'records.mcap'
+    rec = SessionRecorder(path, ['joint_states'], context=ros_context)
+    try:
+        with pytest.raises(BagWriteError, match='reserved'):
+            rec.add_record('cmm_ros.recording', {'a': 'b'})
+        with pytest.raises(BagWriteError, match='must be str'):
+            rec.add_record('x', {'a': 1})
+        rec.add_record('cmm_ros.session_results', {'format': 'f', 'yaml': '[]'})
+        rec.close()
+        with pytest.raises(BagWriteError, match='closed'):
+            rec.add_record('late', {'a': 'b'})
+    finally:
+        rec.destroy_node()
+    records = bag_info(path).records
+    assert records['cmm_ros.session_results'] == {'format': 'f', 'yaml': '[]'}
+    assert records['cmm_ros.recording']['complete'] == 'true'

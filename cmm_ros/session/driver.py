@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 from rclpy.node import Node
 
+from ..bag.writer import BagWriteError
 from ..core.config import CmmConfig
 from ..core.geometry import Geometry
 from .plan import Target
@@ -308,7 +309,10 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         # recording (cmm calibrate) uses what was measured, not what was merely accepted
         for node in nodes.extra:
             if callable(getattr(node, 'add_record', None)):
-                node.add_record(RESULTS_METADATA_NAME, results_record(results))
+                try:
+                    node.add_record(RESULTS_METADATA_NAME, results_record(results))
+                except BagWriteError as exc:  # the recording already failed (disk full)
+                    log(f'the session results are not in the recording: {exc}')
         refused = dict(nodes.kinematics.diagnostics.rejected)
         samples = nodes.interferometer.diagnostics.count
         true = nodes.interferometer.true_geometry
