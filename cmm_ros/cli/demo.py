@@ -100,8 +100,15 @@ def _calibration_session(args: argparse.Namespace, cfg: Any, art: Any, true: Any
     cal = run_session(targets, cfg, seed=seed, rate_hz=1000.0, max_speed=args.cal_speed,
                       sigma_max=1e-5, time_limit=CAL_TIME_LIMIT, record=cal_bag, log=quiet,
                       true_geometry=true)
-    n_ok = sum(r.accepted and len(r.points) > 0 for r in cal.results)
-    log(f'    {n_ok} of {len(targets)} spheres probed, {cal.wall_time:.1f} s')
+    # measured = the dwell ran (its window is in the bag); cmm calibrate uses the readings
+    # of that window, so a dwell whose probe points the kinematics refused still counts
+    n_ok = sum(r.accepted and r.window_ns is not None for r in cal.results)
+    no_points = sum(r.accepted and r.window_ns is not None and not len(r.points)
+                    for r in cal.results)
+    log(f'    {n_ok} of {len(targets)} spheres probed, {cal.wall_time:.1f} s'
+        + (f' ({no_points} without a probe point: kinematics refused '
+           f'{sum(cal.refused_samples.values())} samples, {cal.refused_samples})'
+           if no_points else ''))
     return plan, targets, cal, n_ok
 
 
