@@ -16,7 +16,7 @@ import pytest
 
 from cmm_ros.bag import BagWriter
 from cmm_ros.bag.reader import bag_info
-from cmm_ros.cli._common import CliError
+from cmm_ros.cli import CliError
 from cmm_ros.cli.calibrate import probing_data_from_bag
 from cmm_ros.core.artifact import ball_plate, make_plan, standard_plate_poses
 from cmm_ros.core.calibration import virtual_setup, window_means

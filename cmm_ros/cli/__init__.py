@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 from ._common import CliError
 
-__all__ = ['build_parser', 'main']
+__all__ = ['CliError', 'build_parser', 'main']
 
 
 def build_parser() -> argparse.ArgumentParser:
