@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _faults import wait_file_quiet
 from conftest import wait_for
 
 rclpy = pytest.importorskip('rclpy')
@@ -275,7 +274,7 @@ def test_1khz_30s_nothing_lost(ros_context, tmp_path):
         t0 = time.monotonic()
         pub.run(30.0)
         elapsed = time.monotonic() - t0
-        wait_file_quiet(path, 1.5, 30.0)
+        pub.wait_acked(30.0)          # the recorder holds everything: close() takes it
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
         assert proc.returncode == 0, out.decode()
