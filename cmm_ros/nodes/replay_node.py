@@ -59,6 +59,8 @@ __all__ = ['BagReplay', 'COMMAND_TOPICS', 'is_command_topic', 'trusted_message_c
            'node_specs', 'cli_overrides']
 
 NAME = 'bag_replay'
+#: Bound on the wait for readers' acknowledgements once playback has ended, s.
+DELIVERY_TIMEOUT_S = 10.0
 _MIB = float(2**20)
 
 
@@ -427,6 +429,24 @@ class BagReplay(Node):
             played += 1
         return played
 
+    def wait_delivered(self, timeout: float = DELIVERY_TIMEOUT_S) -> list[str]:
+        """Wait (bounded, ``timeout`` s in all) until every matched reliable reader has
+        acknowledged every message still held by each topic's publisher; the topics
+        for which that did not happen.
+
+        Called once playback has ended, before the process exits: messages still in
+        flight then would otherwise be lost for a reader without any trace (they follow
+        its last received one, so no sequence gap shows them).
+        """
+        from rclpy.duration import Duration
+        deadline = time.monotonic() + timeout
+        late = []
+        for t, pub in self._pubs.items():
+            left = max(deadline - time.monotonic(), 0.0)
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                late.append(t)
+        return late
+
     def report(self) -> list[str]:
         """One line per topic (published, with/without a matched subscriber) and notes."""
         lines = [f'{t}: published {self.published[t]} ({self.matched[t]} with a matched '
@@ -547,8 +567,13 @@ class _Console:
         if node.error is not None:
             print(f'{NAME}: error: {node.error}', file=sys.stderr)
             return 2 if node.bad_input else 1
+        late = node.wait_delivered()
         for line in node.report():
             print(f'{NAME}: {line}', file=sys.stderr)
+        if late:
+            print(f'{NAME}: not acknowledged by every matched reader within '
+                  f'{DELIVERY_TIMEOUT_S:g} s of the end (a reader stalled or gone; what it '
+                  f'had not received is lost to it): {", ".join(late)}', file=sys.stderr)
         return 0
 
 
