@@ -129,13 +129,19 @@ def test_driver_and_kinematics_in_two_namespaces(two_hosts, tmp_path) -> None:
     try:
         # data arrives once discovery crossed the link; the recorder flushes every 0.5 s:
         # wait (bounded) until its growing file holds probe points, not just some bytes
-        def recorded_points() -> int:
+        # both streams: the recorder's joint_states reader matches the driver across the
+        # veth, later than kinematics' (one fresh-clone run recorded 148 joint_states next
+        # to 710 probe points; the bag's before_first said 105+ were sent before it matched)
+        def recorded() -> int:
             try:
-                return len(read_probe_points(bag, recover=True)) if bag.exists() else 0
+                if not bag.exists():
+                    return 0
+                return min(len(read_probe_points(bag, recover=True)),
+                           len(read_joint_states(bag, recover=True)))
             except Exception:  # noqa: BLE001 - a chunk being written: read again
                 return 0
-        wait_for(lambda: recorded_points() > 200, 90.0, None,
-                 'probe points recorded in the second namespace')
+        wait_for(lambda: recorded() > 200, 90.0, None,
+                 'joint_states and probe points recorded in the second namespace')
         end = time.monotonic() + 2.0
         wait_for(lambda: time.monotonic() >= end, 10.0, None, 'two more seconds of data')
         for p in procs:
