@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
+from _faults import pause
 from conftest import wait_for
 
 rclpy = pytest.importorskip('rclpy')
@@ -243,6 +245,33 @@ def test_kinematics_wait_for_subscribers_times_out_with_a_warning(ros_context,
     level, message, values = node._status()
     assert level == DiagnosticStatus.WARN
     assert 'started without' in message and values['started_without_subscribers'] is True
+
+
+def test_kinematics_says_when_its_leg_stream_is_unmatched_or_silent(ros_context,
+                                                                    harness) -> None:
+    """A measuring node with no joint_states writer, or a matched one that sends nothing
+    (what a restarted node fed by nobody looks like), is a WARN naming it; input clears it."""
+    import cmm_ros.nodes.kinematics_node as kn
+    node = KinematicsNode(context=ros_context)
+    h = harness(node)
+    assert node.state == 'measuring'
+    level, message, values = node._status()
+    assert level == DiagnosticStatus.WARN and 'no joint_states publisher matched' in message
+    assert values['joint_states_publishers'] == 0 and values['input_messages'] == 0
+    pub = h.publisher(JointState, 'joint_states', 10)
+    wait_for(lambda: node._sub.get_publisher_count() == 1, 5.0, h.spin, 'writer matched')
+    pause(kn.INPUT_SILENT_S + 0.1, h.spin)
+    level, message, values = node._status()
+    assert level == DiagnosticStatus.WARN, message
+    assert '1 joint_states publisher(s) matched, nothing received for' in message
+    assert values['joint_states_publishers'] == 1
+    assert values['input_idle_s'] >= kn.INPUT_SILENT_S
+    legs = inverse(np.array([0.0, 0.01, 0.4]), node.params.config.geometry)
+    pub.publish(joint_state(time.time_ns(), legs, [0, 0, 0]))
+    wait_for(lambda: node.input_messages == 1, 5.0, h.spin, 'the sample received')
+    level, message, values = node._status()
+    assert (level, message) == (DiagnosticStatus.OK, 'ok'), message
+    assert values['input_messages'] == 1 and values['input_idle_s'] < kn.INPUT_SILENT_S
 
 
 def test_diagnostics_separate_systematic_and_random_parts(ros_context, harness) -> None:

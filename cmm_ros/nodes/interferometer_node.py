@@ -361,6 +361,7 @@ class InterferometerNode(Node):
             'samples_published': self.diagnostics.count,
             'samples_invalid': self.samples_invalid,
             'samples_skipped': self.samples_skipped,
+            'joint_states_subscribers': self._pub.get_subscription_count(),
             'last_stamp_ns': self.last_stamp_ns,
             'block_size': self.block_size,
             'blocks_published': self.blocks_published,

@@ -81,6 +81,11 @@ __all__ = ['KinematicsNode', 'main', 'node_specs', 'REFUSAL_REASONS']
 
 NAME = 'kinematics_node'
 
+#: A matched leg stream silent this long (s) is a WARN on /diagnostics: the stream runs at
+#: hundreds of Hz, so two status periods without a message is a fault, not a lull (a
+#: publisher whose sample budget is spent says so itself, state ``done``).
+INPUT_SILENT_S = 2.0
+
 REFUSAL_REASONS = ('wrong_names', 'wrong_length', 'non_finite', 'invalid_stamp', 'future',
                    'stamp_backwards', 'stale', 'out_of_range', 'inconsistent', 'singular',
                    'bad_block')
@@ -181,6 +186,11 @@ class KinematicsNode(Node):
         self._sub_block: Any = None
         self.state = 'waiting_for_subscribers'
         self.started_without_subscribers = False
+        # input liveness: messages received (accepted or refused), and since when the count
+        # has not moved (checked at the status rate: no clock read per message)
+        self.input_messages = 0
+        self._input_seen = 0
+        self._input_since = time.monotonic()
         self._wait_for = int(v['wait_for_subscribers'])
         self._wait_deadline = time.monotonic() + float(v['wait_for_subscribers_timeout'])
         self._gate: Any = None
@@ -217,6 +227,7 @@ class KinematicsNode(Node):
                                                     self._on_block, self._sub_bqos)
                            if self.block_mode else None)
         self.state = 'measuring'
+        self._input_since = time.monotonic()
         g = self.geometry
         self.get_logger().info(
             f'ready: joint_states -> probe/point, probe/pose in {self.frame_id} '
@@ -301,6 +312,7 @@ class KinematicsNode(Node):
         raise SampleError(reason, f'legs {legs} m: {_DETAIL.get(reason, reason)}')
 
     def _on_joint_state(self, msg: JointState) -> None:
+        self.input_messages += 1
         try:
             status, (x, y, z), cov, stamp_ns = self._solve(msg)
             if status:
@@ -368,6 +380,7 @@ class KinematicsNode(Node):
         return out
 
     def _on_block(self, msg: PointCloud2) -> None:
+        self.input_messages += 1
         try:
             out = self.process_block(msg)
         except BlockError as exc:
@@ -389,11 +402,21 @@ class KinematicsNode(Node):
             parts.append(f'{g.missing} sample(s) missing from the stream')
         if self.started_without_subscribers:
             parts.append('started without its wait_for_subscribers')
+        publishers = self._input_publishers()
+        idle = self._input_idle_s()
+        if self.state == 'measuring' and publishers == 0:
+            parts.append('no joint_states publisher matched')
+        elif self.state == 'measuring' and idle >= INPUT_SILENT_S:
+            parts.append(f'{publishers} joint_states publisher(s) matched, nothing received '
+                         f'for {idle:.1f} s')
         level, message = (diag.WARN, '; '.join(parts)) if parts else (diag.OK, 'ok')
         values: dict[str, Any] = {
             'state': self.state, 'started_without_subscribers': self.started_without_subscribers,
             'last_stamp_ns': self._last_stamp,
             'samples_accepted': d.count, 'geometry': self.geometry.name,
+            'joint_states_publishers': publishers,
+            'input_messages': self.input_messages, 'input_idle_s': round(idle, 3),
+            'probe_point_subscribers': self._pub_point.get_subscription_count(),
             'frame_id': self.frame_id, 'blocks': self.blocks,
             'block_samples': self.block_samples,
             'samples_missing': g.missing, 'missing_gaps': g.gaps,
@@ -403,6 +426,18 @@ class KinematicsNode(Node):
             **self.params.diagnostic_values()}
         values.update(self.uncertainty_split())
         return level, message, values
+
+    def _input_idle_s(self) -> float:
+        """Seconds since the input count last moved (as seen at the status rate), s."""
+        now = time.monotonic()
+        if self.input_messages != self._input_seen:
+            self._input_seen, self._input_since = self.input_messages, now
+        return now - self._input_since
+
+    def _input_publishers(self) -> int:
+        """Writers matched with the leg-stream subscription(s) (0 before measuring)."""
+        return sum(sub.get_publisher_count() for sub in (self._sub, self._sub_block)
+                   if sub is not None)
 
     def uncertainty_split(self) -> dict[str, float]:
         """Systematic and random standard uncertainties (m) at the last accepted point.
