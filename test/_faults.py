@@ -354,6 +354,30 @@ class Stack:
                                              tag=f'kinematics_{n}')
         return self.procs['kinematics']
 
+    def explain(self, diags: Sequence[Any]) -> str:
+        """What a failed wait needs: each node's last status in ``diags``, the graph of
+        joint_states and probe/point as the probe sees it, the processes' logs."""
+        lines = []
+        for name in ('interferometer_node', 'kinematics_node', 'workspace_guard_node'):
+            vals = node_values(diags, name)
+            keep = {k: v for k, v in (vals[-1] if vals else {}).items()
+                    if k in ('state', 'count', 'joint_states_subscribers',
+                             'joint_states_publishers', 'probe_point_subscribers',
+                             'started_without_subscribers', 'rejected_total', 'last_error')}
+            lines.append(f'{name}: {len(vals)} status(es), last {keep}')
+        for topic in ('joint_states', 'probe/point'):
+            pubs = [(i.node_name, str(i.endpoint_gid[:4]))
+                    for i in self.probe.get_publishers_info_by_topic(topic)]
+            subs = [(i.node_name, str(i.endpoint_gid[:4]))
+                    for i in self.probe.get_subscriptions_info_by_topic(topic)]
+            lines.append(f'graph {topic}: publishers {pubs}, subscriptions {subs}')
+        shm = Path('/dev/shm')
+        if shm.is_dir():
+            lines.append(f'/dev/shm: {sorted(p.name for p in shm.iterdir())[:40]}')
+        for key, proc in self.procs.items():
+            lines.append(f'--- {key} (alive {proc.alive()}):\n{proc.output()[-2000:]}')
+        return '\n'.join(lines)
+
     def stop(self) -> dict[str, int]:
         """Interferometer first, let the rest drain into the bag, then the others."""
         rcs: dict[str, int] = {}

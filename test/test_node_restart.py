@@ -67,8 +67,11 @@ def test_kinematics_restart_leaves_the_rest_running_gap_visible(probe, tmp_path)
         assert not statuses(during, 'kinematics_node'), 'killed node still reporting'
         stack.restart_kinematics(2)
         n_diag = len(diags)
-        wait_for(lambda: statuses(diags[n_diag:], 'kinematics_node') and kin_count() > 0,
-                 30.0, spin, 'restarted kinematics measuring')
+        try:
+            wait_for(lambda: statuses(diags[n_diag:], 'kinematics_node') and kin_count() > 0,
+                     30.0, spin, 'restarted kinematics measuring')
+        except AssertionError as exc:
+            raise AssertionError(f'{exc}\n{stack.explain(diags[n_diag:])}') from None
         m = PointStamped()
         m.header.frame_id = 'cmm_frame'
         m.point.x, m.point.y, m.point.z = 0.0, 0.01, 0.41
