@@ -22,11 +22,13 @@ from cmm_ros.nodes.security import fastdds_has_security, fastdds_library, securi
 NS = '{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}'
 
 
-def test_profile_whitelists_loopback_and_shm_only() -> None:
+def test_profile_whitelists_loopback_udp_only() -> None:
+    """UDPv4 on 127.0.0.1 and nothing else: no shared memory, whose ports a restarted
+    process can inherit dead (docs/reliability.md, restart of kinematics_node)."""
     root = ET.parse(REPO / 'config' / 'fastdds' / 'loopback.xml').getroot()
     descs = root.findall(f'.//{NS}transport_descriptor')
     kinds = {d.find(f'{NS}transport_id').text: d.find(f'{NS}type').text for d in descs}
-    assert sorted(kinds.values()) == ['SHM', 'UDPv4']
+    assert sorted(kinds.values()) == ['UDPv4']
     udp = next(d for d in descs if d.find(f'{NS}type').text == 'UDPv4')
     assert [a.text for a in udp.findall(f'{NS}interfaceWhiteList/{NS}address')] == ['127.0.0.1']
     part = root.find(f'.//{NS}participant')

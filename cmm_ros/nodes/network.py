@@ -5,7 +5,7 @@ can reach it: rmw_fastrtps then still binds UDP sockets to 0.0.0.0 and a peer th
 the host's address matches the stack (measured, docs/security.md). So by default
 (``CMM_ROS_NETWORK`` unset or ``loopback``) every executable, ``cmm session`` and the test
 suite load the shipped Fast DDS profile ``config/fastdds/loopback.xml`` (UDPv4
-whitelisted to 127.0.0.1 plus shared memory, no builtin transports, discovery by unicast
+whitelisted to 127.0.0.1, no shared memory, no builtin transports, discovery by unicast
 to 127.0.0.1), unless the user has set a profile of their own
 (``FASTRTPS_DEFAULT_PROFILES_FILE`` / ``FASTDDS_DEFAULT_PROFILES_FILE``), which wins.
 

@@ -4,9 +4,16 @@
 
   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST limits whom a participant looks for, not who
   can reach it: without this file Fast DDS binds its UDP sockets to 0.0.0.0 and a peer that
-  knows the host's address can match (and command) the stack. Here the only transports
-  are UDPv4 whitelisted to 127.0.0.1 and shared memory (useBuiltinTransports false), so
-  every socket is bound to 127.0.0.1 and nothing outside this host can reach a node.
+  knows the host's address can match (and command) the stack. Here the only transport is
+  UDPv4 whitelisted to 127.0.0.1 (useBuiltinTransports false), so every socket is bound
+  to 127.0.0.1 and nothing outside this host can reach a node.
+
+  No shared-memory transport, on purpose: with Fast DDS 2.14.5's SHM, a node killed
+  (SIGKILL, crash) and restarted can be matched with its publisher both ways and still
+  receive nothing, for good (measured: 2 of 50 restarts of kinematics_node, and one CI
+  run; eProsima/Fast-DDS#5053, fix PR #4737 not merged), and every killed process leaves
+  its segments in /dev/shm. Over UDP loopback the same restart gets its data every time,
+  at no measured cost (docs/reliability.md, "Restart of kinematics_node").
 
   Selected by cmm_ros/nodes/_network.py when the user has not set
   FASTRTPS_DEFAULT_PROFILES_FILE / FASTDDS_DEFAULT_PROFILES_FILE; CMM_ROS_NETWORK=multi-host
@@ -25,10 +32,6 @@
              participants per domain on this host, as rmw_fastrtps's LOCALHOST mode -->
         <maxInitialPeersRange>32</maxInitialPeersRange>
       </transport_descriptor>
-      <transport_descriptor>
-        <transport_id>cmm_ros_shm</transport_id>
-        <type>SHM</type>
-      </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="cmm_ros_loopback" is_default_profile="true">
       <rtps>
@@ -43,7 +46,6 @@
         </builtin>
         <userTransports>
           <transport_id>cmm_ros_udp_loopback</transport_id>
-          <transport_id>cmm_ros_shm</transport_id>
         </userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>
       </rtps>
