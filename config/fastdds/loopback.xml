@@ -10,8 +10,8 @@
 
   No shared-memory transport, on purpose: with Fast DDS 2.14.5's SHM, a node killed
   (SIGKILL, crash) and restarted can be matched with its publisher both ways and still
-  receive nothing, for good (measured: 2 of 50 restarts of kinematics_node, and one CI
-  run; eProsima/Fast-DDS#5053, fix PR #4737 not merged), and every killed process leaves
+  receive nothing, for good (measured: 2 of 54 runs of the kinematics_node restart
+  test, and one CI run; eProsima/Fast-DDS#5053, fix PR #4737 not merged), and every killed process leaves
   its segments in /dev/shm. Over UDP loopback the same restart gets its data every time,
   at no measured cost (docs/reliability.md, "Restart of kinematics_node").
 
