@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ from ..arrays import BoolArray, FloatArray
 from ..model.config import CmmConfig
 from ..model.errormodel import output_covariance
 from ..model.kinematics import as_points, inverse
+from . import adaptive
 from .adaptive import (
     DEFAULT_MAX_TRIALS,
     KEPT_SAMPLES,
@@ -51,21 +53,19 @@ from .adaptive import (
     _mahalanobis2,
     _nominal_inputs,
     adaptive_monte_carlo,
-    batch_size,
-    coverage_intervals,
     numerical_tolerance,
 )
+from .adaptive import batch_size as batch_size
+from .adaptive import coverage_intervals as coverage_intervals
 from .gum_inputs import InputDistribution, InputModel, input_model
 from .montecarlo import propagate, sample_parameters
 
-__all__ = [
-    'GumError', 'batch_size', 'numerical_tolerance', 'coverage_intervals', 'GufResult',
-    'first_order', 'AdaptiveResult', 'adaptive_monte_carlo', 'CoverageEllipsoid',
-    'coverage_ellipsoid', 'ellipsoid_k', 'Validation', 'validate_first_order',
-    'Evaluation', 'evaluate', 'GridValidation', 'validate_grid', 'Table1Explanation',
-    'explain_table1', 'DEFAULT_MAX_TRIALS', 'VALIDATION_TOLERANCE_SCALE', 'KEPT_SAMPLES',
-    'RegionStatistics',
-]
+#: This module's names, after those of :mod:`.adaptive` that it re-exports (the ones it
+#: does not use itself are imported ``as`` themselves: explicit re-exports).
+__all__ = [*adaptive.__all__,
+           'GufResult', 'first_order', 'CoverageEllipsoid', 'coverage_ellipsoid', 'ellipsoid_k',
+           'Validation', 'validate_first_order', 'Evaluation', 'evaluate', 'GridValidation',
+           'validate_grid', 'Table1Explanation', 'explain_table1', 'VALIDATION_TOLERANCE_SCALE']
 
 #: Numerical tolerance of the MCM run used for validation, as a fraction of delta.
 VALIDATION_TOLERANCE_SCALE = 0.5
@@ -130,12 +130,13 @@ def ellipsoid_k(p: float = 0.95, dim: int = 3) -> float:
 class CoverageEllipsoid:
     """3-D coverage region (JCGM 102 7.7).
 
+    The region is given by ``p``, ``center`` and ``covariance``; its coverage factor,
+    semi-axes and axes follow from them (properties).
+
     Attributes
     ----------
     p : float
-    k : float, sqrt(chi2_3^-1(p)) (2.796 for p = 0.95)
     center : (3,) y, m; covariance : (3, 3) U_y, m^2
-    semi_axes : (3,) k sqrt(eigenvalues), ascending, m; axes : (3, 3) unit eigenvectors (columns)
     mc_fraction : float or None
         Fraction of the MC trials inside this (analytic) ellipsoid.
     mc_k : float or None
@@ -146,14 +147,31 @@ class CoverageEllipsoid:
     """
 
     p: float
-    k: float
     center: FloatArray
     covariance: FloatArray
-    semi_axes: FloatArray
-    axes: FloatArray
     mc_fraction: float | None = None
     mc_k: float | None = None
     mc_k_analytic: float | None = None
+
+    @property
+    def k(self) -> float:
+        """sqrt(chi2_3^-1(p)) (2.796 for p = 0.95)."""
+        return ellipsoid_k(self.p)
+
+    @cached_property
+    def _eigh(self) -> tuple[FloatArray, FloatArray]:
+        w, v = np.linalg.eigh(self.covariance)
+        return w, v
+
+    @property
+    def semi_axes(self) -> FloatArray:
+        """(3,) k sqrt(eigenvalues of the covariance), ascending, m."""
+        return self.k * np.sqrt(np.maximum(self._eigh[0], 0.0))
+
+    @property
+    def axes(self) -> FloatArray:
+        """(3, 3) unit eigenvectors (columns) of the covariance, in semi-axis order."""
+        return self._eigh[1]
 
 
 def coverage_ellipsoid(center: Any, covariance: Any, p: float = 0.95,
@@ -179,7 +197,6 @@ def coverage_ellipsoid(center: Any, covariance: Any, p: float = 0.95,
     cov = np.asarray(covariance, dtype=float)
     if c.shape != (3,) or cov.shape != (3, 3):
         raise GumError(f'center must be (3,) and covariance (3, 3), got {c.shape}, {cov.shape}')
-    w, v = np.linalg.eigh(cov)
     frac = mck = mcka = None
     if samples is not None:
         s = np.asarray(samples, dtype=float)
@@ -190,9 +207,8 @@ def coverage_ellipsoid(center: Any, covariance: Any, p: float = 0.95,
         mck = float(np.sqrt(np.quantile(d2m, p)))
     elif region is not None:
         frac, mcka, mck = region.fraction, region.k_reference, region.k_mc
-    return CoverageEllipsoid(p=_check_p(p), k=k, center=c, covariance=cov,
-                             semi_axes=k * np.sqrt(np.maximum(w, 0.0)), axes=v,
-                             mc_fraction=frac, mc_k=mck, mc_k_analytic=mcka)
+    return CoverageEllipsoid(p=_check_p(p), center=c, covariance=cov, mc_fraction=frac,
+                             mc_k=mck, mc_k_analytic=mcka)
 
 
 # --------------------------------------------------------------------- validation
