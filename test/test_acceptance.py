@@ -21,8 +21,9 @@ from cmm_ros.core.calibration.e0 import (
     run_length_test,
 )
 from cmm_ros.core.calibration.fit import STREAM_PROBING, virtual_machine
-from cmm_ros.core.model.config import load_config
-from cmm_ros.core.model.geometry import Geometry, Tolerances
+from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.config_file import load_config
+from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import forward, inverse
 
 NOMINAL = Geometry()

@@ -536,7 +536,7 @@ def test_malformed_params_file_clear_error(tmp_path, case, edit, needle) -> None
 # ---------------------------------------------------------------- plausible uncertainty
 
 def _live_config() -> CmmConfig:
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     return load_config(CONFIG)
 
 

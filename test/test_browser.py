@@ -33,7 +33,7 @@ PANEL = (0.27, 0.04, 0.69, 0.9)
 def _bag(tmp: Path, viz: bool) -> Path:
     # what users get: the shipped configuration (rectangular tolerances), not the
     # source's eps = 3 sigma, whose ellipsoid is half as wide
-    from cmm_ros.core.model.config import load_config, read_ros_parameters
+    from cmm_ros.core.model.config_file import load_config, read_ros_parameters
     from cmm_ros.session import Target, run_session
     bag = tmp / ('with_markers.mcap' if viz else 'no_markers.mcap')
     plan = [Target('centre', (0.0, 0.0, 0.4), 0.3, 'accepted'),

@@ -30,7 +30,8 @@ from cmm_ros.core.calibration.fit import (
     virtual_machine,
     virtual_setup,
 )
-from cmm_ros.core.model.geometry import Geometry, Tolerances
+from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import inverse
 
 NOMINAL = Geometry()
@@ -223,7 +224,7 @@ def test_block_covariance_equals_the_dense_formula(monkeypatch, with_prior):
     per-sphere sums see 0..5 probings each.
     """
     from cmm_ros.core.calibration import fit
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     plate = ball_plate(4, 3, 0.025, uncertainty=80e-9)
     _, _, _, full = _data(11, plate)
     keep = (np.arange(full.readings.shape[0]) % 7 != 3) & (full.sphere_index != 5)

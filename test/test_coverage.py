@@ -29,7 +29,8 @@ from cmm_ros.core.calibration.fit import (
     virtual_machine,
     virtual_setup,
 )
-from cmm_ros.core.model.config import CmmConfig, load_config
+from cmm_ros.core.model.config import CmmConfig
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.errormodel import KinematicsModel, output_covariance
 from cmm_ros.core.model.kinematics import forward, inverse
 from cmm_ros.core.simulation.simulator import draw_true_geometry

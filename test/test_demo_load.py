@@ -31,7 +31,7 @@ def _truth(points, cfg) -> list[str]:
 
 
 def test_demo_exits_0_with_two_busy_loops_beside_it(tmp_path) -> None:
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     from cmm_ros.session import default_plan
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', MPLBACKEND='Agg')
     out = tmp_path / 'demo'
@@ -69,5 +69,5 @@ def _demo_config():
     """The configuration ``cmm demo`` runs with (no options: the live one)."""
     from conftest import CONFIG
 
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     return load_config(CONFIG)   # what config_from_args(live=True) loads without --config

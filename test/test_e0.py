@@ -19,7 +19,8 @@ from cmm_ros.core.calibration.e0 import (
     run_length_test,
 )
 from cmm_ros.core.calibration.fit import virtual_machine
-from cmm_ros.core.model.geometry import Geometry, Tolerances
+from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import forward
 from cmm_ros.core.simulation.simulator import PICOMETRE, measure_legs
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from cmm_ros.core import PRESETS, CmmConfig, Geometry, GeometryError, Tolerances, load_config
-from cmm_ros.core.model.config import ConfigError, config_from_parameters, read_ros_parameters
+from cmm_ros.core.model.config import ConfigError, config_from_parameters
+from cmm_ros.core.model.config_file import read_ros_parameters
 
 
 @pytest.mark.parametrize('kwargs, match', [

@@ -10,9 +10,9 @@ import pytest
 from scipy import stats
 
 from cmm_ros.cli import main
-from cmm_ros.core.model.config import CmmConfig, load_config
+from cmm_ros.core.model.config import CmmConfig, Tolerances
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.errormodel import output_covariance
-from cmm_ros.core.model.geometry import Tolerances
 from cmm_ros.core.model.kinematics import inverse
 from cmm_ros.core.uncertainty import gum
 from cmm_ros.core.uncertainty.gum_inputs import (

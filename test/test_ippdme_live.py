@@ -120,7 +120,7 @@ def _point(line: str) -> tuple[np.ndarray, np.ndarray, float]:
 def test_client_session_measures_the_reference_sphere(server: _Server) -> None:
     from cmm_ros.core.measure.features import fit_sphere
     from cmm_ros.core.measure.workpiece import load_workpiece
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     from cmm_ros.core.uncertainty.task import sphere_task, task_uncertainty
     from cmm_ros.ippdme.csy import frame_to_machine, machine_to_frame
 
@@ -282,7 +282,7 @@ def test_a_part_program_over_ippdme_is_what_the_virtual_machine_measures(
     from cmm_ros.core.measure.program import Contacts, measure, plan, program_from_dict
     from cmm_ros.core.measure.taskmc import task_monte_carlo
     from cmm_ros.core.measure.workpiece import load_workpiece, touch
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     from cmm_ros.core.model.kinematics import forward, inverse
     from cmm_ros.ippdme.csy import frame_dir_to_machine, frame_to_machine, machine_to_frame
 

@@ -19,7 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
-from cmm_ros.core.model.config import load_config  # noqa: E402
+from cmm_ros.core.model.config_file import load_config  # noqa: E402
 from cmm_ros.ippdme.dialog import TcpClient, wait_lines  # noqa: E402
 from cmm_ros.ippdme.grammar import check_response  # noqa: E402
 from cmm_ros.nodes.ippdme_server import IppdmeServerNode  # noqa: E402

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from cmm_ros.core.model import layout
-from cmm_ros.core.model.geometry import Geometry, Tolerances
+from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.geometry import Geometry
 
 
 def test_canonical_order_and_groups() -> None:

@@ -19,7 +19,7 @@ from conftest import CONFIG, REPO
 
 from cmm_ros.core.calibration.artifact import load_artifact
 from cmm_ros.core.calibration.misfit import dwell_sigma_floor, misfit_test, widen
-from cmm_ros.core.model.config import load_config
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.uncertainty.coverage import calibration_coverage, simulated_calibration
 
 PLATE = load_artifact(REPO / 'config' / 'artifacts' / 'ball_plate_5x5_20mm.yaml')

@@ -44,7 +44,7 @@ from conftest import CONFIG, wait_for
 pytest.importorskip('rclpy')
 
 from cmm_ros.bag.reader import bag_info, read_joint_states, read_probe_points  # noqa: E402
-from cmm_ros.core.model.config import load_config  # noqa: E402
+from cmm_ros.core.model.config_file import load_config  # noqa: E402
 from cmm_ros.core.model.kinematics import forward  # noqa: E402
 from cmm_ros.nodes.network import ENV, PROFILE_ENVS  # noqa: E402
 

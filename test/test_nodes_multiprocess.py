@@ -16,7 +16,7 @@ from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from cmm_ros.core.model.config import load_config  # noqa: E402
+from cmm_ros.core.model.config_file import load_config  # noqa: E402
 from cmm_ros.core.model.errormodel import output_covariance  # noqa: E402
 from cmm_ros.core.model.kinematics import inverse  # noqa: E402
 from cmm_ros.core.uncertainty.task import total_parameter_covariance  # noqa: E402

@@ -11,7 +11,8 @@ from _faults import exe, ros_env
 from conftest import CONFIG
 
 from cmm_ros.core.model import parameter_names
-from cmm_ros.core.model.config import ConfigError, load_config, read_ros_parameters
+from cmm_ros.core.model.config import ConfigError
+from cmm_ros.core.model.config_file import load_config, read_ros_parameters
 
 rclpy = pytest.importorskip('rclpy')
 

@@ -5,16 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cmm_ros.core.model.config import CmmConfig, ConfigError, parse_parameter_covariance
+from cmm_ros.core.model.config import (
+    CmmConfig,
+    ConfigError,
+    ParameterCovariance,
+    Tolerances,
+    parse_parameter_covariance,
+)
 from cmm_ros.core.model.errormodel import (
     KinematicsModel,
     machine_covariance,
     output_covariance,
     validate_parameter_covariance,
 )
-from cmm_ros.core.model.geometry import Geometry, GeometryError, Tolerances
+from cmm_ros.core.model.geometry import Geometry, GeometryError
 from cmm_ros.core.model.layout import LEGS, N_PARAMS
-from cmm_ros.core.model.parameter_covariance import ParameterCovariance
 
 DESIGN = Geometry()
 PTS = np.array([[0.0, 0.0, 0.4], [0.03, -0.02, 0.38], [-0.04, 0.05, 0.43]])

@@ -14,16 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cmm_ros.core.model.parameter_covariance as pc
+import cmm_ros.core.model.config as pc
 from cmm_ros.bag.reprocess import recompute
 from cmm_ros.core.model.config import (
     CmmConfig,
     ConfigError,
+    ParameterCovariance,
     config_from_parameters,
-    load_config,
-    published_model,
-    recorded_model,
 )
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.errormodel import (
     DEFAULT_RANGE_MARGIN,
     KinematicsModel,
@@ -33,12 +32,9 @@ from cmm_ros.core.model.errormodel import (
 )
 from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import inverse
+from cmm_ros.core.model.kinematics_model import published_model, recorded_model
 from cmm_ros.core.model.layout import LEGS, N_PARAMS
-from cmm_ros.core.model.parameter_covariance import (
-    NoiseError,
-    ParameterCovariance,
-    reading_noise_variances,
-)
+from cmm_ros.core.model.noise import NoiseError, reading_noise_variances
 
 ROOT = Path(__file__).resolve().parents[1]
 PTS = np.array([[0.0, 0.0, 0.4], [0.012, -0.021, 0.41], [0.03, -0.02, 0.38],

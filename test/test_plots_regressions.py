@@ -28,7 +28,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 from matplotlib.text import Annotation  # noqa: E402
 
-from cmm_ros.core.model.config import load_config  # noqa: E402
+from cmm_ros.core.model.config_file import load_config  # noqa: E402
 from cmm_ros.core.model.errormodel import K95_3D  # noqa: E402
 from cmm_ros.session.plan import Target  # noqa: E402
 from cmm_ros.session.report import SessionResult, TargetResult, plot_session  # noqa: E402

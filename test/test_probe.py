@@ -17,7 +17,7 @@ from cmm_ros.core.measure.probe import (
     simulate_probing,
 )
 from cmm_ros.core.measure.workpiece import SphereFeature, Workpiece, load_workpiece
-from cmm_ros.core.model.config import load_config
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import forward
 from cmm_ros.core.simulation.simulator import draw_true_geometry

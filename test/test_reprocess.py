@@ -138,8 +138,8 @@ def test_offline_refuses_exactly_what_the_node_refuses(ros_context) -> None:
     """``recompute`` (offline) and the kinematics node's per-message path give the same
     status and the same point for samples at the edges of the accepted leg range."""
     pytest.importorskip('rclpy')
+    from cmm_ros.core.model.config import total_parameter_covariance
     from cmm_ros.core.model.errormodel import STATUS_NAMES
-    from cmm_ros.core.model.parameter_covariance import total_parameter_covariance
     from cmm_ros.nodes.kinematics_node import KinematicsNode
     from cmm_ros.nodes.messages import joint_state
 

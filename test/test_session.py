@@ -72,7 +72,7 @@ def test_same_machine_with_calibrated_parameters(tmp_path, capsys) -> None:
     """cmm session --config F.yaml --machine-seed S measures the machine F.yaml was made on."""
     from cmm_ros.cli import main
     from cmm_ros.core.calibration.fit import virtual_machine
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     from cmm_ros.core.model.errormodel import K95_3D, output_covariance
     cal = tmp_path / 'F.yaml'
     assert main(['calibrate', '--simulate', '--seed', '5', '--out', str(cal), '--json']) == 0
@@ -94,7 +94,7 @@ def test_same_machine_with_calibrated_parameters(tmp_path, capsys) -> None:
     t_nom = runs['nominal']['targets'][0]
     # what the node published is the calibrated posterior, full and correlated
     # (plus the node's 1 nm reading noise: probe/pose is the total of one sample)
-    from cmm_ros.core.model.parameter_covariance import total_parameter_covariance
+    from cmm_ros.core.model.config import total_parameter_covariance
     expect = output_covariance(t_cal['mean'], cfg.geometry,
                                total_parameter_covariance(cfg.parameter_covariance, 1e-9))
     np.testing.assert_allclose(np.array(t_cal['covariance']), expect, rtol=1e-6)

@@ -31,7 +31,7 @@ SIGMA_MAX = 1.75e-6
 def test_guard_stopped_longer_than_the_old_verdict_timeout(tmp_path) -> None:
     from rclpy.parameter import Parameter
 
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     from cmm_ros.core.model.guard import GuardLimits, WorkspaceGuard
     from cmm_ros.nodes.interferometer_node import InterferometerNode
     from cmm_ros.nodes.kinematics_node import KinematicsNode

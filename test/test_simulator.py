@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cmm_ros.core.model.geometry import Geometry, Tolerances
+from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import inverse
 from cmm_ros.core.simulation.simulator import (
     BeamSettings,

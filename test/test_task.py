@@ -18,7 +18,7 @@ import pytest
 from cmm_ros.cli import main as cmm
 from cmm_ros.core.model.config import CmmConfig
 from cmm_ros.core.model.errormodel import KinematicsModel, jacobian, output_covariance
-from cmm_ros.core.model.parameter_covariance import NoiseError
+from cmm_ros.core.model.noise import NoiseError
 from cmm_ros.core.uncertainty.task import (
     TaskError,
     distance_task,

@@ -16,7 +16,7 @@ from cmm_ros.core.measure.taskbatch import program_points
 from cmm_ros.core.measure.taskform import stated_form, stated_forms
 from cmm_ros.core.measure.taskmc import task_monte_carlo
 from cmm_ros.core.measure.workpiece import FormError, load_workpiece
-from cmm_ros.core.model.config import load_config
+from cmm_ros.core.model.config_file import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PROGRAM = load_program(ROOT / 'config' / 'programs' / 'test_part.yaml')

@@ -35,7 +35,7 @@ from cmm_ros.core.measure.taskmc import (
     values_one_by_one,
 )
 from cmm_ros.core.measure.workpiece import load_workpiece
-from cmm_ros.core.model.config import load_config
+from cmm_ros.core.model.config_file import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 PROGRAM = load_program(ROOT / 'config' / 'programs' / 'test_part.yaml')

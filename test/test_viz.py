@@ -319,7 +319,7 @@ def test_shipped_layout_plots_fit_what_the_shipped_config_publishes() -> None:
 
     from conftest import CONFIG, REPO
 
-    from cmm_ros.core.model.config import load_config
+    from cmm_ros.core.model.config_file import load_config
     from cmm_ros.core.model.errormodel import output_covariance
     from cmm_ros.nodes.viz_node import node_specs
     cfg = load_config(CONFIG)

@@ -24,7 +24,7 @@ from cmm_ros.core.measure.workpiece import (
     path_collides,
     touch,
 )
-from cmm_ros.core.model.config import load_config
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.kinematics import inverse
 
 R_TIP = 2.5e-4

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from conftest import CONFIG
 
-from cmm_ros.core.model.config import load_config
-from cmm_ros.core.model.geometry import Tolerances
+from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.uncertainty.coverage import (
     ENVELOPE_POINT_NAMES,
     envelope_points,

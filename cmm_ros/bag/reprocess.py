@@ -2,7 +2,7 @@
 
 Pure numpy (no ROS graph): the recorded ``joint_states`` leg readings go through the
 same :class:`~cmm_ros.core.model.errormodel.KinematicsModel` the kinematics node uses, from
-the same factory (:func:`~cmm_ros.core.model.config.published_model`: its geometry,
+the same factory (:func:`~cmm_ros.core.model.kinematics_model.published_model`: its geometry,
 parameter covariance plus reading noise, and range margin, the last two as the session
 recorded them: a sample the node refuses is refused here with the same status), then
 the result is compared, sample by sample (matched on the header stamp), with the
@@ -33,15 +33,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..core.model.config import (
-    CmmConfig,
-    ConfigError,
-    config_from_parameters,
-    published_model,
-    recorded_model,
-)
+from ..core.model.config import CmmConfig, ConfigError, config_from_parameters
 from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, KinematicsModel, jacobian
 from ..core.model.geometry import PARAMETER_NAMES, Geometry
+from ..core.model.kinematics_model import published_model, recorded_model
 from .outputs import CsvSink, McapSink, write_csv, write_mcap
 
 __all__ = ['Reprocessed', 'Difference', 'recompute', 'compare_points', 'explain',

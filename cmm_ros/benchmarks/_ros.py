@@ -168,7 +168,7 @@ def kin_overrides() -> list[Any]:
         return []
     from rclpy.parameter import Parameter
 
-    from ..core.model.config import load_config
+    from ..core.model.config_file import load_config
     return [Parameter(k, value=v) for k, v in load_config(KIN_PARAMS[0]).to_parameters().items()]
 
 

@@ -150,7 +150,7 @@ def _live(gets: int, points: int, rate_hz: float) -> dict[str, Any]:
     from rclpy.parameter import Parameter
 
     from .._share import config_dir
-    from ..core.model.config import load_config
+    from ..core.model.config_file import load_config
     from ..ippdme.dialog import TcpClient
     from ..nodes.ippdme_server import IppdmeServerNode
     from ..nodes.network import apply_network_profile

@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 
 from .._share import config_dir
-from ..core.model.config import CmmConfig, load_config
+from ..core.model.config import CmmConfig
+from ..core.model.config_file import load_config
 from ..core.model.geometry import PRESETS
 
 __all__ = ['CliError', 'add_command', 'add_config_arguments', 'add_output_arguments',

@@ -25,7 +25,8 @@ from ..core.calibration.e0 import (
     run_length_test,
 )
 from ..core.calibration.fit import STREAM_ACCEPTANCE, virtual_machine
-from ..core.model.config import CmmConfig, load_config, read_ros_parameters
+from ..core.model.config import CmmConfig
+from ..core.model.config_file import load_config, read_ros_parameters
 from ..core.model.geometry import Geometry, preset
 from ..core.simulation.simulator import PICOMETRE
 from ..core.yaml_io import read_yaml

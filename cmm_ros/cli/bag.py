@@ -137,7 +137,7 @@ def _record_lines(records: dict[str, dict[str, str]]) -> list[str]:
 
 def _reprocess(args: argparse.Namespace) -> int:
     from ..bag.reprocess import reprocess_bag
-    from ..core.model.config import load_config
+    from ..core.model.config_file import load_config
     from ._common import progress
 
     cfg = (load_config(args.config, preset_name=args.preset)

@@ -125,7 +125,7 @@ def _calibrate(cal_bag: Path, plan: Any, art: Any, cfg: Any, true: Any, seed: in
                cal_file: Path, log: Any) -> Any:
     """Step 3: ``cmm calibrate`` of the recording; the calibrated configuration."""
     from ..core.calibration.fit import CalibrationError, identify
-    from ..core.model.config import load_config
+    from ..core.model.config_file import load_config
     from .calibrate import bag_use_text, probing_data_from_bag, write_calibration
     data = probing_data_from_bag(cal_bag, plan, geometry=cfg.geometry)
     log(f'    {bag_use_text(data.truth)}')

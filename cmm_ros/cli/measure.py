@@ -117,7 +117,7 @@ def probe_parameters(config_file: Path | None) -> dict[str, Any]:
     """The ``probe.*`` values (prefix removed) of the live parameters file
     (``config/cmm.yaml``), overridden by those of ``config_file`` (a calibrated file
     written by ``cmm calibrate --out`` has none)."""
-    from ..core.model.config import read_ros_parameters
+    from ..core.model.config_file import read_ros_parameters
     from ._common import LIVE_CONFIG
     params: dict[str, Any] = {}
     for path in (LIVE_CONFIG if LIVE_CONFIG.is_file() else None, config_file):

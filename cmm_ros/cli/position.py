@@ -35,7 +35,8 @@ from ..core.calibration.fit import (
     virtual_machine,
     virtual_setup,
 )
-from ..core.model.config import CmmConfig, ConfigError, load_config
+from ..core.model.config import CmmConfig, ConfigError
+from ..core.model.config_file import load_config
 from ..core.model.geometry import Geometry
 from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit, table
 

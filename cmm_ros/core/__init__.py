@@ -1,8 +1,9 @@
 """Pure numpy measurement model of the tripod micro-CMM (never imports rclpy)."""
 
-from .model.config import CmmConfig, ConfigError, load_config
+from .model.config import CmmConfig, ConfigError, Tolerances
+from .model.config_file import load_config
 from .model.errormodel import K95_3D, jacobian, output_covariance, principal_sigma
-from .model.geometry import PARAMETER_NAMES, PRESETS, Geometry, GeometryError, Tolerances, preset
+from .model.geometry import PARAMETER_NAMES, PRESETS, Geometry, GeometryError, preset
 from .model.kinematics import (
     InconsistentLengthsError,
     KinematicsError,

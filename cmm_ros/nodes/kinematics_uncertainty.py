@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from ..core.model.config import ParameterCovariance, Tolerances
 from ..core.model.errormodel import output_covariance, principal_sigma, random_covariance
-from ..core.model.geometry import Geometry, Tolerances
-from ..core.model.parameter_covariance import ParameterCovariance
+from ..core.model.geometry import Geometry
 from ..core.uncertainty.worstcase import worst_case_systematic
 
 __all__ = ['uncertainty_split']

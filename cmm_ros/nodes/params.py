@@ -48,8 +48,8 @@ from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ..core.model.config import CmmConfig, config_from_parameters
-from ..core.model.geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
+from ..core.model.config import CmmConfig, Tolerances, config_from_parameters
+from ..core.model.geometry import PRESETS, Geometry, GeometryError, preset
 from ..core.model.parameter_names import is_declared
 from .rclpy_adapter import parameter_overrides
 

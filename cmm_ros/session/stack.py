@@ -316,7 +316,8 @@ def session_metadata(config: CmmConfig, true_geometry: Geometry, seed: int, rate
     With the running ``kinematics`` node, the settings of its model (``noise_sigma``,
     ``range_margin``, m: ``KinematicsModel.settings()``) are recorded too, so that
     ``cmm reprocess`` rebuilds the node's model with the same factory and recomputes its
-    covariance and range checks exactly (:func:`~cmm_ros.core.model.config.recorded_model`).
+    covariance and range checks exactly
+    (:func:`~cmm_ros.core.model.kinematics_model.recorded_model`).
     """
     meta: dict[str, Any] = {
         'nominal': config.to_parameters(),

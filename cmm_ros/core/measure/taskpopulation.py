@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from ..arrays import FloatArray
-from ..model.geometry import Geometry, Tolerances
+from ..model.config import Tolerances
+from ..model.geometry import Geometry
 from ..uncertainty.coverage import draw_deviations, machine_offsets
 from ..uncertainty.task import draw_parameter_deviations
 

@@ -1,7 +1,8 @@
-"""The stack's configuration: ROS parameter files <-> geometry, tolerances, convention.
+"""The machine as stated: geometry, tolerances, Lambda_p, and their ROS parameters.
 
-One ROS 2 parameters file (``config/cmm.yaml``, keyed ``/**: ros__parameters:``)
-holds the geometry and tolerances every node shares. Keys (SI units)::
+One ROS 2 parameters file (``config/cmm.yaml``, keyed ``/**: ros__parameters:``; read by
+:mod:`cmm_ros.core.model.config_file`) holds the geometry and tolerances every node
+shares. Keys (SI units)::
 
     preset: design                 # base parameter set, see geometry.PRESETS
     geometry.frame_radius: [..3..] # m     (any geometry.* key overrides the preset)
@@ -22,41 +23,44 @@ default, which the commands that reproduce the source use; the live stack
 uncertainty of a machine built anywhere within +-eps: ``rectangular``
 (sigma = eps / sqrt 3, GUM 4.3.7), chosen by the coverage test (docs/uncertainty.md).
 
-The published covariance flows in one form: :class:`CmmConfig` builds and validates
-Lambda_p once (:attr:`CmmConfig.lambda_p`, a diagonal or full
-:class:`ParameterCovariance`), and :func:`published_model` hands it, with the reading
+The tolerance flows in one form, one way, through this module: the parameters become
+:class:`Tolerances` (:func:`config_from_parameters`), :class:`CmmConfig` builds and
+validates Lambda_p once (:attr:`CmmConfig.lambda_p`, a :class:`ParameterCovariance`:
+diagonal, kept as its 15 variances and never densified, or a full
+``tolerance.covariance`` such as a calibration's posterior, checked once: finite,
+symmetric, non-negative variances, positive semi-definite; a full matrix whose
+off-diagonal entries are all exactly zero is kept as diagonal), and
+:func:`~cmm_ros.core.model.kinematics_model.published_model` hands it, with the reading
 noise added by :meth:`ParameterCovariance.with_reading_noise`, to the
-:class:`KinematicsModel` that maps it once to its kinematic form (the leg blocks'
-variances, or the 9 x 9 form over (a_i, b_i, o_i) of a full one). The kinematics node,
-``cmm reprocess`` (:func:`recorded_model`, from the settings a session records) and
-``cmm session`` (through the node) publish what that one factory builds.
+:class:`~cmm_ros.core.model.kinematics_model.KinematicsModel` that maps it once to its
+kinematic form (the leg blocks' variances, or the 9 x 9 form over (a_i, b_i, o_i)).
 
-This module is pure Python/numpy; the nodes declare the same names as ROS parameters.
+Canonical parameter order: :mod:`cmm_ros.core.model.layout`. Pure Python/numpy; the nodes
+declare the same names as ROS parameters.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from ..yaml_io import read_yaml
-from .geometry import PRESETS, Geometry, GeometryError, Tolerances, preset
-from .kinematics_model import DEFAULT_RANGE_MARGIN, KinematicsModel
-from .layout import N_PARAMS
-from .parameter_covariance import ParameterCovariance
-from .parameter_names import NODE_PARAMETERS, is_declared
+from ._kernels import _machine_form
+from .geometry import PRESETS, Geometry, GeometryError, as_vec3, preset, refuse_unknown_keys
+from .layout import GROUPS, LEGS, N_LEGS, N_PARAMS, PARAMETER_NAMES, leg_block_indices
+from .noise import reading_noise_variances
 
-__all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
-           'read_ros_parameters', 'parse_covariance', 'parse_parameter_covariance',
-           'ParameterCovariance', 'COVARIANCE_FLOOR', 'covariance_ratio', 'check_plausible',
-           'published_model', 'recorded_model']
+__all__ = ['CmmConfig', 'ConfigError', 'Tolerances', 'ParameterCovariance',
+           'as_parameter_covariance', 'total_parameter_covariance', 'config_from_parameters',
+           'parse_covariance', 'parse_parameter_covariance', 'COVARIANCE_FLOOR',
+           'covariance_ratio', 'check_plausible']
+
+FloatArray = NDArray[np.float64]
 
 #: Smallest accepted ratio of a full parameter covariance to what the tolerances allow,
 #: in standard deviations along its most improved kinematic direction
@@ -67,6 +71,302 @@ __all__ = ['CmmConfig', 'ConfigError', 'load_config', 'config_from_parameters',
 COVARIANCE_FLOOR = 1e-3
 
 Convention = Literal['normal', 'rectangular']
+
+_LEG_BLOCKS = np.array([leg_block_indices(i) for i in range(N_LEGS)])  # (3, 5)
+_OFF_LEGS = np.ones(N_PARAMS, dtype=bool)
+_OFF_LEGS[LEGS] = False
+_O_SLOTS = np.arange(2, 9, 3)  # o_1..3 in the (9, 9) form's order a1 b1 o1 a2 b2 o2 ...
+
+_DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Symmetric tolerances +-eps of the 15 parameters, SI units.
+
+    Parameters
+    ----------
+    leg : (3,) float, m
+        eps(l_i), interferometer / leg-length tolerance.
+    platform_radius, frame_radius : (3,) float, m
+        eps(Rp_i), eps(Rf_i).
+    platform_angle, frame_angle : (3,) float, rad
+        eps(thp_i), eps(thf_i).
+
+    Notes
+    -----
+    The source's values are the defaults: 1 um on legs, 2 um on radii and
+    0.0005 deg on every angle.
+    """
+
+    leg: tuple[float, float, float] = (1.0e-6, 1.0e-6, 1.0e-6)
+    platform_radius: tuple[float, float, float] = (2.0e-6, 2.0e-6, 2.0e-6)
+    frame_radius: tuple[float, float, float] = (2.0e-6, 2.0e-6, 2.0e-6)
+    platform_angle: tuple[float, float, float] = (0.0005 * _DEG,) * 3
+    frame_angle: tuple[float, float, float] = (0.0005 * _DEG,) * 3
+
+    def __post_init__(self) -> None:
+        for key in (g.key for g in GROUPS):
+            vals = as_vec3(f'tolerance.{key}', getattr(self, key))
+            for i, v in enumerate(vals):
+                if v < 0.0:
+                    raise GeometryError(f'tolerance.{key}[{i}] must be >= 0, got {v!r}')
+            object.__setattr__(self, key, vals)
+
+    @property
+    def eps(self) -> FloatArray:
+        """(15,) tolerances in canonical order (m, rad)."""
+        return np.concatenate([getattr(self, g.key) for g in GROUPS])
+
+    def sigma(self, convention: Literal['normal', 'rectangular'] = 'normal',
+              k: float = 3.0) -> FloatArray:
+        """(15,) standard uncertainties from the tolerances.
+
+        Parameters
+        ----------
+        convention : {'normal', 'rectangular'}
+            ``'normal'``: eps is k standard deviations (the source, k = 3).
+            ``'rectangular'``: uniform over +-eps, sigma = eps / sqrt(3) (GUM 4.3.7).
+        k : float
+            Coverage factor for ``'normal'``; must be > 0.
+        """
+        if convention == 'normal':
+            if not (math.isfinite(k) and k > 0):
+                raise GeometryError(f'coverage factor k must be finite and > 0, got {k!r}')
+            return self.eps / k
+        if convention == 'rectangular':
+            return self.eps / math.sqrt(3.0)
+        raise GeometryError(
+            f"tolerance convention must be 'normal' or 'rectangular', got {convention!r}")
+
+    def covariance(self, convention: Literal['normal', 'rectangular'] = 'normal',
+                   k: float = 3.0) -> FloatArray:
+        """(15, 15) diagonal parameter covariance Lambda_p (m^2, rad^2, m rad)."""
+        return np.diag(self.sigma(convention, k) ** 2)
+
+    def scaled(self, leg: float | None = None) -> Tolerances:
+        """A copy with the leg tolerance replaced (m), for comparison curves."""
+        return replace(self, leg=(leg, leg, leg)) if leg is not None else self
+
+    def to_dict(self) -> dict[str, list[float]]:
+        """Plain SI dictionary (ROS parameter names without the ``tolerance.`` prefix)."""
+        return {
+            'leg': list(self.leg),
+            'platform_radius': list(self.platform_radius),
+            'frame_radius': list(self.frame_radius),
+            'platform_angle': list(self.platform_angle),
+            'frame_angle': list(self.frame_angle),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, base: Tolerances | None = None) -> Tolerances:
+        """Build from a mapping of the keys of :meth:`to_dict` (missing keys from ``base``)."""
+        base = base if base is not None else Tolerances()
+        refuse_unknown_keys(data, base.to_dict(), 'tolerance')
+        return replace(base, **dict(data))
+
+
+def _frozen(arr: FloatArray) -> FloatArray:
+    arr.setflags(write=False)
+    return arr
+
+
+class ParameterCovariance:
+    """Lambda_p of the 15 parameters (canonical order; m^2, m rad, rad^2).
+
+    Parameters
+    ----------
+    value : (15,) or (15, 15) array_like, or ParameterCovariance
+        Variances (diagonal) or a full covariance.
+
+    Attributes
+    ----------
+    is_diagonal : bool
+        No correlations: the fast diagonal kernels apply.
+
+    Raises
+    ------
+    GeometryError
+        Not numeric, wrong shape, not finite, not symmetric (relative 1e-10), a
+        negative variance (named), or not positive semi-definite (correlation
+        eigenvalue below -1e-9).
+    """
+
+    __slots__ = ('_var', '_matrix', 'is_diagonal', '_machine')
+    _var: FloatArray
+    _matrix: FloatArray | None
+    is_diagonal: bool
+    _machine: tuple[Geometry, FloatArray] | None
+
+    def __init__(self, value: Any):
+        self._machine = None
+        if isinstance(value, ParameterCovariance):
+            self._var, self._matrix = value._var, value._matrix
+            self.is_diagonal, self._machine = value.is_diagonal, value._machine
+            return
+        try:
+            arr = np.array(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise GeometryError(f'parameter covariance must be numeric, got {value!r}') from exc
+        n = N_PARAMS
+        if arr.shape == (n,):
+            self._init_diagonal(arr)
+            return
+        if arr.shape != (n, n):
+            raise GeometryError(
+                f'parameter covariance must be (15,) variances or (15, 15), got {arr.shape}')
+        if not np.isfinite(arr).all():
+            raise GeometryError('parameter covariance must be finite')
+        if not np.allclose(arr, arr.T, rtol=1e-10, atol=0.0):
+            raise GeometryError('parameter covariance must be symmetric')
+        self._init_matrix(arr)
+
+    @classmethod
+    def from_symmetric(cls, matrix: FloatArray) -> ParameterCovariance:
+        """A Lambda_p from a (15, 15) float array its caller has checked finite and
+        symmetric (``config.parse_parameter_covariance``): only the variances and positive
+        semi-definiteness are checked here, not the rest again. Keeps ``matrix``."""
+        out = cls.__new__(cls)
+        out._machine = None
+        out._init_matrix(matrix)
+        return out
+
+    def _init_matrix(self, arr: FloatArray) -> None:
+        """The checks of a finite, symmetric (15, 15) ``arr`` that remain: non-negative
+        variances, diagonal or positive semi-definite."""
+        diag = np.diag(arr).copy()
+        _check_variances(diag)
+        if np.count_nonzero(arr - np.diag(diag)) == 0:
+            self._var, self._matrix = _frozen(diag), None
+            self.is_diagonal = True
+            return
+        pos = np.maximum(diag, 0)
+        scale = np.sqrt(np.outer(pos, pos))
+        with np.errstate(invalid='ignore', divide='ignore'):
+            corr = np.where(scale > 0, arr / np.where(scale > 0, scale, 1.0), 0.0)
+        if np.linalg.eigvalsh(corr).min() < -1e-9:
+            raise GeometryError('parameter covariance is not positive semi-definite')
+        self._var, self._matrix = _frozen(diag), _frozen(arr)
+        self.is_diagonal = False
+
+    def _init_diagonal(self, var: FloatArray) -> None:
+        if not np.isfinite(var).all():
+            raise GeometryError('parameter covariance must be finite')
+        _check_variances(var)
+        self._var, self._matrix = _frozen(var), None
+        self.is_diagonal = True
+
+    @classmethod
+    def from_variances(cls, variances: Any) -> ParameterCovariance:
+        """A diagonal Lambda_p from (15,) variances."""
+        arr = np.array(variances, dtype=float)
+        if arr.shape != (N_PARAMS,):
+            raise GeometryError(f'parameter variances must have shape (15,), got {arr.shape}')
+        return cls(arr)
+
+    @classmethod
+    def from_sigma(cls, sigma: Any) -> ParameterCovariance:
+        """A diagonal Lambda_p from (15,) standard uncertainties (m, rad)."""
+        return cls.from_variances(np.asarray(sigma, dtype=float) ** 2)
+
+    @property
+    def diagonal(self) -> FloatArray:
+        """(15,) variances (read-only)."""
+        return self._var
+
+    @property
+    def matrix(self) -> FloatArray:
+        """(15, 15) matrix (read-only; built on first use when diagonal)."""
+        if self._matrix is None:
+            self._matrix = _frozen(np.diag(self._var))
+        return self._matrix
+
+    @property
+    def sigma(self) -> FloatArray:
+        """(15,) standard uncertainties sqrt(max(variance, 0)) (m, rad)."""
+        return np.sqrt(np.maximum(self._var, 0.0))
+
+    def machine_form(self, geometry: Geometry) -> FloatArray:
+        """(9, 9) form over the kinematic numbers (a_i, b_i, o_i) for ``geometry``
+        (:func:`~cmm_ros.core.model.errormodel.machine_covariance`), made once and kept
+        (read-only; made anew for another geometry)."""
+        if self._machine is None or self._machine[0] != geometry:
+            self._machine = (geometry, _frozen(_machine_form(geometry, self.matrix)))
+        return self._machine[1]
+
+    def leg_blocks(self) -> FloatArray:
+        """(3, 5) variances in leg-block order (l, Rp, Rf, thp, thf) of each leg."""
+        return self._var[_LEG_BLOCKS]
+
+    def with_added_variances(self, variances: Any) -> ParameterCovariance:
+        """Lambda_p + diag(``variances``) (e.g. reading noise on the leg slots); a diagonal
+        one stays diagonal.
+
+        Not validated again: a valid covariance plus non-negative variances is valid.
+
+        Parameters
+        ----------
+        variances : (15,) array_like
+            Non-negative variances to add.
+        """
+        add = np.asarray(variances, dtype=float)
+        if add.shape != (N_PARAMS,) or not np.isfinite(add).all() or (add < 0).any():
+            raise GeometryError('added variances must be 15 finite values >= 0')
+        out = ParameterCovariance.__new__(ParameterCovariance)
+        out._var = _frozen(self._var + add)
+        out._matrix = None if self.is_diagonal else _frozen(self.matrix + np.diag(add))
+        out.is_diagonal = self.is_diagonal
+        out._machine = None
+        if self._machine is not None and not add[_OFF_LEGS].any():
+            # variances on the leg slots only: the o_i diagonal of the (9, 9) form (T maps
+            # l_i to o_i with 1 and to nothing else), so the kept form carries over exactly
+            geometry, form = self._machine
+            moved = form.copy()
+            moved[_O_SLOTS, _O_SLOTS] += add[LEGS]
+            out._machine = (geometry, _frozen(moved))
+        return out
+
+    def with_reading_noise(self, noise_sigma: float, samples: int = 1) -> ParameterCovariance:
+        """Lambda_p plus the reading noise on the leg slots: what one sample (the mean of
+        ``samples`` readings of ``noise_sigma`` m each) sees; ``self`` when ``noise_sigma``
+        is 0. The variances and the NoiseError of :func:`reading_noise_variances`."""
+        add = reading_noise_variances(noise_sigma, samples)
+        return self if noise_sigma == 0 else self.with_added_variances(add)
+
+    def __repr__(self) -> str:
+        kind = 'diagonal' if self.is_diagonal else 'full'
+        return f'ParameterCovariance({kind}, sigma={self.sigma.tolist()!r})'
+
+
+def _check_variances(var: FloatArray) -> None:
+    if (var < 0).any():
+        i = int(np.flatnonzero(var < 0)[0])
+        raise GeometryError(f'variance of {PARAMETER_NAMES[i]} is negative: {var[i]!r}')
+
+
+def as_parameter_covariance(value: Any) -> ParameterCovariance:
+    """``value`` itself if it is a :class:`ParameterCovariance`, else one built from it."""
+    return value if isinstance(value, ParameterCovariance) else ParameterCovariance(value)
+
+
+def total_parameter_covariance(param_cov: Any, noise_sigma: float, samples: int = 1
+                               ) -> FloatArray:
+    """Dense (15, 15) ``Lambda_p`` plus the reading noise, for callers that want a matrix
+    (the published path keeps the object: :meth:`ParameterCovariance.with_reading_noise`).
+
+    Parameters
+    ----------
+    param_cov : (15,) or (15, 15) array_like, or ParameterCovariance
+    noise_sigma : float, m
+    samples : int >= 1
+
+    Returns
+    -------
+    (15, 15) float array, m^2
+        A new array.
+    """
+    lam = as_parameter_covariance(param_cov).with_reading_noise(noise_sigma, samples)
+    return np.array(lam.matrix)
 
 
 class ConfigError(GeometryError):
@@ -259,68 +559,6 @@ def check_plausible(config: CmmConfig) -> None:
             'set tolerance.allow_implausible_covariance to accept it (WARN on /diagnostics)')
 
 
-def published_model(config: CmmConfig, *, noise_sigma: float = 0.0,
-                    range_margin: float = DEFAULT_RANGE_MARGIN) -> KinematicsModel:
-    """The model of what the kinematics node publishes for ``config``: the one factory.
-
-    ``config.lambda_p`` (validated once, when the configuration was built: the
-    tolerances' diagonal or a full ``tolerance.covariance`` such as a calibration's
-    posterior) plus the reading noise on the leg slots, mapped once to the model's
-    kinematic form. Per point, ``KinematicsModel.solve_one`` / ``solve`` /
-    ``solve_into`` give ``J (Lambda_p + N) J^T``, systematic plus random.
-
-    Parameters
-    ----------
-    config : CmmConfig
-        Nominal geometry and Lambda_p (e.g. :func:`load_config` of a calibrated file).
-    noise_sigma : float, m
-        Reading noise per sample (the node's ``noise_sigma``); 0 = systematic part only.
-    range_margin : float, m
-        Accepted excess of a physical leg beyond [l_min, l_max] (the node's
-        ``range_margin``).
-
-    Returns
-    -------
-    KinematicsModel
-        ``systematic`` is ``config.lambda_p`` itself (not copied, not validated again).
-
-    Raises
-    ------
-    NoiseError, ValueError
-        For a bad ``noise_sigma`` or ``range_margin`` (named).
-    """
-    return KinematicsModel(config.geometry, config.lambda_p, range_margin,
-                           noise_sigma=noise_sigma)
-
-
-def recorded_model(config: CmmConfig, settings: Any) -> KinematicsModel:
-    """:func:`published_model` with the settings a session recorded
-    (``KinematicsModel.settings()``: ``noise_sigma``, ``range_margin``).
-
-    Parameters
-    ----------
-    config : CmmConfig
-    settings : mapping or None
-        Missing keys (a recording made before they were recorded, or none at all) take
-        0 noise and :data:`DEFAULT_RANGE_MARGIN`.
-
-    Raises
-    ------
-    ConfigError
-        A recorded value that is not a number (named).
-    """
-    got = settings if isinstance(settings, Mapping) else {}
-    values = {'noise_sigma': 0.0, 'range_margin': DEFAULT_RANGE_MARGIN}
-    for key in values:
-        if key in got:
-            try:
-                values[key] = float(got[key])
-            except (TypeError, ValueError):
-                raise ConfigError(f'recorded kinematics {key} must be a number, got '
-                                  f'{got[key]!r:.60}') from None
-    return published_model(config, **values)
-
-
 def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None) -> CmmConfig:
     """Build a configuration from flat ROS parameters (unknown ``geometry.*`` keys refused).
 
@@ -358,95 +596,3 @@ def config_from_parameters(params: Mapping[str, Any], *, name: str | None = None
     if cov is not None and not allow_implausible:
         check_plausible(config)
     return config
-
-
-def read_ros_parameters(path: str | Path, node_name: str | None = None, *,
-                        check_names: bool = True) -> dict[str, Any]:
-    """Read a ROS 2 parameters YAML file into a flat dictionary.
-
-    Merges the ``/**`` section with the section of ``node_name`` (if given), the way
-    rcl does.
-
-    Parameters
-    ----------
-    path : path
-    node_name : str, optional
-    check_names : bool
-        Refuse a key that no node of the stack declares (in the merged sections and in
-        the section of any of the stack's nodes): rclpy would silently ignore it, so a
-        typo (``geometry.l_maxx``, ``guard.sigma_mx``) would go unnoticed
-        (:mod:`cmm_ros.core.model.parameter_names`).
-
-    Raises
-    ------
-    ConfigError
-        With the file name, for malformed files and unknown keys (named).
-    """
-    path = Path(path)
-    doc = read_yaml(path, 'parameters file', ConfigError)
-    if not isinstance(doc, dict):
-        raise ConfigError(f'parameters file {path} must map node names to ros__parameters')
-    flat: dict[str, Any] = {}
-    for section, body in doc.items():
-        if section != '/**' and (node_name is None or section.lstrip('/') != node_name):
-            continue
-        if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
-            raise ConfigError(f'parameters file {path}: section {section!r} has no '
-                              'ros__parameters mapping')
-        flat.update(_flatten(body['ros__parameters']))
-    if check_names:
-        _check_names(path, doc)
-    if not flat:
-        raise ConfigError(f"parameters file {path} has no '/**' ros__parameters section")
-    return flat
-
-
-def _check_names(path: Path, doc: Mapping[str, Any]) -> None:
-    """ConfigError naming the first key of a stack section that no node declares."""
-    ours = set(NODE_PARAMETERS) - {'shared'}
-    for section, body in doc.items():
-        node = str(section).rsplit('/', 1)[-1]
-        if section != '/**' and node not in ours:
-            continue  # another package's node: not ours to judge
-        if not isinstance(body, dict) or not isinstance(body.get('ros__parameters'), dict):
-            raise ConfigError(f'parameters file {path}: section {section!r} has no '
-                              'ros__parameters mapping')
-        for key in _flatten(body['ros__parameters']):
-            if not is_declared(key):
-                raise ConfigError(f'parameters file {path}: unknown parameter {key!r} in '
-                                  f'section {section!r}: no node of cmm_ros declares it '
-                                  '(a typo? declared names: docs/nodes.md)')
-
-
-def _flatten(tree: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        name = f'{prefix}{key}'
-        if isinstance(value, dict):
-            out.update(_flatten(value, name + '.'))
-        else:
-            out[name] = value
-    return out
-
-
-def load_config(path: str | Path | None = None, *, preset_name: str | None = None) -> CmmConfig:
-    """Load the configuration from a parameters file, a preset, or the defaults.
-
-    Parameters
-    ----------
-    path : path, optional
-        ROS 2 parameters file. With neither argument, the ``design`` preset and the
-        source's tolerances with k = 3.
-    preset_name : str, optional
-        Named preset (overrides the file's ``preset`` key).
-    """
-    params: dict[str, Any] = read_ros_parameters(path) if path is not None else {}
-    if preset_name is not None:
-        params = {k: v for k, v in params.items() if not k.startswith('geometry.')}
-        params['preset'] = preset_name
-    name = None if path is None else (preset_name or params.get('preset') or Path(path).name)
-    try:
-        return config_from_parameters(params, name=name)
-    except GeometryError as exc:
-        where = f' in {path}' if path is not None else ''
-        raise ConfigError(f'{exc}{where}') from exc

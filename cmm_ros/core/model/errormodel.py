@@ -34,11 +34,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._kernels import _covariance, _LegConstants
+from .config import ParameterCovariance, as_parameter_covariance
 from .geometry import Geometry
 from .kinematics import KinematicsError, as_points
 from .kinematics_model import DEFAULT_RANGE_MARGIN, STATUS_NAMES, KinematicsModel
 from .layout import N_LEGS, N_PARAMS, leg_block_indices
-from .parameter_covariance import ParameterCovariance, as_parameter_covariance, check_noise
+from .noise import check_noise
 
 __all__ = [
     'SingularConfigurationError',
@@ -187,7 +188,7 @@ def leg_jacobian(points: Any, geometry: Geometry) -> FloatArray:
 def validate_parameter_covariance(cov: Any) -> FloatArray:
     """Check a parameter covariance: (15,) variances or a (15, 15) symmetric PSD matrix.
 
-    The checks of :class:`~cmm_ros.core.model.parameter_covariance.ParameterCovariance`;
+    The checks of :class:`~cmm_ros.core.model.config.ParameterCovariance`;
     kernels take that type (or build it once) so that a diagonal one stays diagonal.
 
     Returns

@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,7 +46,6 @@ __all__ = [
     'PARAMETER_UNITS',
     'GeometryError',
     'Geometry',
-    'Tolerances',
     'PRESETS',
     'preset',
     'leg_block_indices',
@@ -60,7 +59,7 @@ class GeometryError(ValueError):
     """An invalid geometry or tolerance; the message names the offending value."""
 
 
-def _vec3(name: str, value: Any) -> tuple[float, float, float]:
+def as_vec3(name: str, value: Any) -> tuple[float, float, float]:
     """Coerce ``value`` to a 3-tuple of finite floats or raise naming ``name``."""
     try:
         arr = np.asarray(value, dtype=float)
@@ -124,13 +123,14 @@ class Geometry:
     name: str = field(default='design', compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, 'frame_radius', _vec3('geometry.frame_radius', self.frame_radius))
         object.__setattr__(
-            self, 'platform_radius', _vec3('geometry.platform_radius', self.platform_radius))
-        object.__setattr__(self, 'frame_angle', _vec3('geometry.frame_angle', self.frame_angle))
+            self, 'frame_radius', as_vec3('geometry.frame_radius', self.frame_radius))
         object.__setattr__(
-            self, 'platform_angle', _vec3('geometry.platform_angle', self.platform_angle))
-        object.__setattr__(self, 'leg_offset', _vec3('geometry.leg_offset', self.leg_offset))
+            self, 'platform_radius', as_vec3('geometry.platform_radius', self.platform_radius))
+        object.__setattr__(self, 'frame_angle', as_vec3('geometry.frame_angle', self.frame_angle))
+        object.__setattr__(
+            self, 'platform_angle', as_vec3('geometry.platform_angle', self.platform_angle))
+        object.__setattr__(self, 'leg_offset', as_vec3('geometry.leg_offset', self.leg_offset))
         object.__setattr__(self, 'l_min', _scalar('geometry.l_min', self.l_min))
         object.__setattr__(self, 'l_max', _scalar('geometry.l_max', self.l_max))
         for key in ('frame_radius', 'platform_radius'):
@@ -238,7 +238,7 @@ class Geometry:
         Unknown keys raise :class:`GeometryError` so that typos are not ignored.
         """
         base = base if base is not None else Geometry()
-        _refuse_unknown_keys(data, base.to_dict(), 'geometry')
+        refuse_unknown_keys(data, base.to_dict(), 'geometry')
         return replace(base, **dict(data), name=name if name is not None else base.name)
 
 
@@ -246,96 +246,7 @@ def _signed_area(x: FloatArray, y: FloatArray) -> float:
     return 0.5 * float((x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0]))
 
 
-_DEG = math.pi / 180.0
-
-
-@dataclass(frozen=True)
-class Tolerances:
-    """Symmetric tolerances +-eps of the 15 parameters, SI units.
-
-    Parameters
-    ----------
-    leg : (3,) float, m
-        eps(l_i), interferometer / leg-length tolerance.
-    platform_radius, frame_radius : (3,) float, m
-        eps(Rp_i), eps(Rf_i).
-    platform_angle, frame_angle : (3,) float, rad
-        eps(thp_i), eps(thf_i).
-
-    Notes
-    -----
-    The source's values are the defaults: 1 um on legs, 2 um on radii and
-    0.0005 deg on every angle.
-    """
-
-    leg: tuple[float, float, float] = (1.0e-6, 1.0e-6, 1.0e-6)
-    platform_radius: tuple[float, float, float] = (2.0e-6, 2.0e-6, 2.0e-6)
-    frame_radius: tuple[float, float, float] = (2.0e-6, 2.0e-6, 2.0e-6)
-    platform_angle: tuple[float, float, float] = (0.0005 * _DEG,) * 3
-    frame_angle: tuple[float, float, float] = (0.0005 * _DEG,) * 3
-
-    def __post_init__(self) -> None:
-        for key in (g.key for g in GROUPS):
-            vals = _vec3(f'tolerance.{key}', getattr(self, key))
-            for i, v in enumerate(vals):
-                if v < 0.0:
-                    raise GeometryError(f'tolerance.{key}[{i}] must be >= 0, got {v!r}')
-            object.__setattr__(self, key, vals)
-
-    @property
-    def eps(self) -> FloatArray:
-        """(15,) tolerances in canonical order (m, rad)."""
-        return np.concatenate([getattr(self, g.key) for g in GROUPS])
-
-    def sigma(self, convention: Literal['normal', 'rectangular'] = 'normal',
-              k: float = 3.0) -> FloatArray:
-        """(15,) standard uncertainties from the tolerances.
-
-        Parameters
-        ----------
-        convention : {'normal', 'rectangular'}
-            ``'normal'``: eps is k standard deviations (the source, k = 3).
-            ``'rectangular'``: uniform over +-eps, sigma = eps / sqrt(3) (GUM 4.3.7).
-        k : float
-            Coverage factor for ``'normal'``; must be > 0.
-        """
-        if convention == 'normal':
-            if not (math.isfinite(k) and k > 0):
-                raise GeometryError(f'coverage factor k must be finite and > 0, got {k!r}')
-            return self.eps / k
-        if convention == 'rectangular':
-            return self.eps / math.sqrt(3.0)
-        raise GeometryError(
-            f"tolerance convention must be 'normal' or 'rectangular', got {convention!r}")
-
-    def covariance(self, convention: Literal['normal', 'rectangular'] = 'normal',
-                   k: float = 3.0) -> FloatArray:
-        """(15, 15) diagonal parameter covariance Lambda_p (m^2, rad^2, m rad)."""
-        return np.diag(self.sigma(convention, k) ** 2)
-
-    def scaled(self, leg: float | None = None) -> Tolerances:
-        """A copy with the leg tolerance replaced (m), for comparison curves."""
-        return replace(self, leg=(leg, leg, leg)) if leg is not None else self
-
-    def to_dict(self) -> dict[str, list[float]]:
-        """Plain SI dictionary (ROS parameter names without the ``tolerance.`` prefix)."""
-        return {
-            'leg': list(self.leg),
-            'platform_radius': list(self.platform_radius),
-            'frame_radius': list(self.frame_radius),
-            'platform_angle': list(self.platform_angle),
-            'frame_angle': list(self.frame_angle),
-        }
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], *, base: Tolerances | None = None) -> Tolerances:
-        """Build from a mapping of the keys of :meth:`to_dict` (missing keys from ``base``)."""
-        base = base if base is not None else Tolerances()
-        _refuse_unknown_keys(data, base.to_dict(), 'tolerance')
-        return replace(base, **dict(data))
-
-
-def _refuse_unknown_keys(data: Mapping[str, Any], known: Mapping[str, Any], what: str) -> None:
+def refuse_unknown_keys(data: Mapping[str, Any], known: Mapping[str, Any], what: str) -> None:
     """GeometryError naming the keys of ``data`` that ``known`` lacks (typos are not ignored)."""
     unknown = set(data) - set(known)
     if unknown:

@@ -9,6 +9,7 @@ Python floats for one message).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -28,11 +29,12 @@ from ._kernels import (
     _full_terms,
     _LegConstants,
 )
+from .config import CmmConfig, ConfigError, as_parameter_covariance
 from .geometry import Geometry
 from .kinematics import KinematicsError, forward_ab
-from .parameter_covariance import as_parameter_covariance
 
-__all__ = ['KinematicsModel', 'STATUS_NAMES', 'DEFAULT_RANGE_MARGIN']
+__all__ = ['KinematicsModel', 'STATUS_NAMES', 'DEFAULT_RANGE_MARGIN', 'published_model',
+           'recorded_model']
 
 #: Default accepted excess of a physical leg beyond [l_min, l_max], m (the kinematics
 #: node's ``range_margin`` parameter and the offline reprocessing use the same value).
@@ -136,7 +138,7 @@ class KinematicsModel:
 
     def settings(self) -> dict[str, float]:
         """``noise_sigma`` and ``range_margin`` (m): with the configuration, what rebuilds
-        this model (:func:`~cmm_ros.core.model.config.recorded_model`; a session records
+        this model (:func:`~cmm_ros.core.model.kinematics_model.recorded_model`; a session records
         them for ``cmm reprocess``)."""
         return {'noise_sigma': self.noise_sigma, 'range_margin': self.range_margin}
 
@@ -339,3 +341,66 @@ class KinematicsModel:
         if cov is None:
             return _SINGULAR, nan3, nan6
         return 0, xyz, cov
+
+
+def published_model(config: CmmConfig, *, noise_sigma: float = 0.0,
+                    range_margin: float = DEFAULT_RANGE_MARGIN) -> KinematicsModel:
+    """The model of what the kinematics node publishes for ``config``: the one factory.
+
+    ``config.lambda_p`` (validated once, when the configuration was built: the
+    tolerances' diagonal or a full ``tolerance.covariance`` such as a calibration's
+    posterior) plus the reading noise on the leg slots, mapped once to the model's
+    kinematic form. Per point, ``KinematicsModel.solve_one`` / ``solve`` /
+    ``solve_into`` give ``J (Lambda_p + N) J^T``, systematic plus random.
+
+    Parameters
+    ----------
+    config : CmmConfig
+        Nominal geometry and Lambda_p (e.g.
+        :func:`~cmm_ros.core.model.config_file.load_config` of a calibrated file).
+    noise_sigma : float, m
+        Reading noise per sample (the node's ``noise_sigma``); 0 = systematic part only.
+    range_margin : float, m
+        Accepted excess of a physical leg beyond [l_min, l_max] (the node's
+        ``range_margin``).
+
+    Returns
+    -------
+    KinematicsModel
+        ``systematic`` is ``config.lambda_p`` itself (not copied, not validated again).
+
+    Raises
+    ------
+    NoiseError, ValueError
+        For a bad ``noise_sigma`` or ``range_margin`` (named).
+    """
+    return KinematicsModel(config.geometry, config.lambda_p, range_margin,
+                           noise_sigma=noise_sigma)
+
+
+def recorded_model(config: CmmConfig, settings: Any) -> KinematicsModel:
+    """:func:`published_model` with the settings a session recorded
+    (``KinematicsModel.settings()``: ``noise_sigma``, ``range_margin``).
+
+    Parameters
+    ----------
+    config : CmmConfig
+    settings : mapping or None
+        Missing keys (a recording made before they were recorded, or none at all) take
+        0 noise and :data:`DEFAULT_RANGE_MARGIN`.
+
+    Raises
+    ------
+    ConfigError
+        A recorded value that is not a number (named).
+    """
+    got = settings if isinstance(settings, Mapping) else {}
+    values = {'noise_sigma': 0.0, 'range_margin': DEFAULT_RANGE_MARGIN}
+    for key in values:
+        if key in got:
+            try:
+                values[key] = float(got[key])
+            except (TypeError, ValueError):
+                raise ConfigError(f'recorded kinematics {key} must be a number, got '
+                                  f'{got[key]!r:.60}') from None
+    return published_model(config, **values)

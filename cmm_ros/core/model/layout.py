@@ -57,7 +57,7 @@ class ParameterGroup:
     symbol : str
         Per-leg symbol: parameter names are ``symbol + '1'`` .. ``symbol + '3'``.
     key : str
-        Field of :class:`~cmm_ros.core.model.geometry.Tolerances` (and the ``tolerance.*``
+        Field of :class:`~cmm_ros.core.model.config.Tolerances` (and the ``tolerance.*``
         parameter) holding its +-eps; for the radii and angles also the field of
         :class:`~cmm_ros.core.model.geometry.Geometry` holding its nominal values.
     unit : str

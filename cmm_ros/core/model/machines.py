@@ -27,7 +27,8 @@ from ..arrays import FloatArray
 from .layout import FRAME_ANGLES, FRAME_RADII, N_PARAMS, PLATFORM_ANGLES, PLATFORM_RADII
 
 if TYPE_CHECKING:
-    from .geometry import Geometry, Tolerances
+    from .config import Tolerances
+    from .geometry import Geometry
 
 __all__ = [
     'BUILD_DISTRIBUTIONS',

@@ -41,16 +41,13 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ..model.config import total_parameter_covariance
 from ..model.errormodel import jacobian, random_covariance, validate_parameter_covariance
 from ..model.geometry import Geometry
 from ..model.kinematics import forward_ab, physical_lengths
 from ..model.layout import FRAME_ANGLES, FRAME_RADII, PLATFORM_ANGLES, PLATFORM_RADII
 from ..model.machines import build_deviations, joint_offsets, normal_deviations, uniform_deviations
-from ..model.parameter_covariance import (
-    check_noise,
-    reading_noise_covariance,
-    total_parameter_covariance,
-)
+from ..model.noise import check_noise, reading_noise_covariance
 
 __all__ = [
     'TaskError',
@@ -486,7 +483,7 @@ class TaskSimulation:
 def _draw_deviations(lam: FloatArray, machines: int, rng: np.random.Generator,
                      distribution: Distribution, tolerances: Any | None = None) -> FloatArray:
     if distribution == 'simulator':
-        from ..model.geometry import Tolerances
+        from ..model.config import Tolerances
         if not isinstance(tolerances, Tolerances):
             raise TaskError("distribution 'simulator' needs the build tolerances "
                             f'(a Tolerances), got {tolerances!r}')

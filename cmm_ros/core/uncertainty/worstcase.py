@@ -34,8 +34,9 @@ from typing import Any
 import numpy as np
 
 from ..arrays import FloatArray
+from ..model.config import Tolerances
 from ..model.errormodel import jacobian
-from ..model.geometry import Geometry, Tolerances
+from ..model.geometry import Geometry
 from ..model.kinematics import as_points, forward_ab, physical_lengths
 from ..model.layout import N_PARAMS
 
