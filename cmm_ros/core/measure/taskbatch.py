@@ -56,10 +56,6 @@ class ProgramPoints:
     slices: dict[str, slice]
     tip_radius: float
 
-    @property
-    def n(self) -> int:
-        return int(self.centres.shape[0])
-
 
 def program_points(program: Program, tip_radius: float, part_frame: Any | None = None
                    ) -> ProgramPoints:

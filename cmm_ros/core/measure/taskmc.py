@@ -240,7 +240,7 @@ def _batch(st: _Setup, m: int, rng: np.random.Generator, sd: FloatArray | None,
     offsets = trigger_offsets(st.probe, pp.directions, m, rng)
     if sd is not None:  # the part's form: more material moves the centre out
         offsets = offsets - rng.standard_normal(offsets.shape) * sd
-    noise = (rng.standard_normal((m, pp.n, 3)) * st.noise_sigma if st.noise_sigma > 0
+    noise = (rng.standard_normal((m, *pp.centres.shape)) * st.noise_sigma if st.noise_sigma > 0
              else None)
     delta = st.stated.draw(m, rng) if st.stated is not None else None
 

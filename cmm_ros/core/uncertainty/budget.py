@@ -102,6 +102,10 @@ class Budget:
     groups: dict[str, FloatArray]
     sort_by: str
 
+    def _percent(self, term: FloatArray) -> FloatArray:
+        """(3,) a variance term in percent of u^2(x), u^2(y), u^2(z)."""
+        return 100.0 * term / self.variance
+
     @property
     def sigma(self) -> FloatArray:
         """(3,) combined standard uncertainties u(x), u(y), u(z), m."""
@@ -109,10 +113,10 @@ class Budget:
 
     @property
     def correlation_percent(self) -> FloatArray:
-        return 100.0 * self.correlation / self.variance
+        return self._percent(self.correlation)
 
     def group_percent(self) -> dict[str, FloatArray]:
-        return {k: 100.0 * v / self.variance for k, v in self.groups.items()}
+        return {k: self._percent(v) for k, v in self.groups.items()}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain SI dictionary (JSON-ready after numpy conversion)."""
@@ -126,7 +130,7 @@ class Budget:
                 'sensitivity': r.c, 'contribution': r.contribution,
                 'variance': r.variance, 'percent': r.percent} for r in self.rows],
             'correlation': {'variance': self.correlation, 'percent': self.correlation_percent},
-            'groups': {k: {'variance': v, 'percent': 100.0 * v / self.variance}
+            'groups': {k: {'variance': v, 'percent': self._percent(v)}
                        for k, v in self.groups.items()},
         }
 
