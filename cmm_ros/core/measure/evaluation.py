@@ -23,9 +23,9 @@ from ..arrays import FloatArray
 from .planning import Contacts, ideal_contacts
 from .program import CharacteristicSpec, Program, ProgramError
 
-__all__ = ['FeatureFit', 'CharacteristicResult', 'Measurement', 'measure', 'evaluate',
-           'characteristic_value', 'characteristic_values', 'fit_features', 'fit_kind',
-           'nominal_values']
+__all__ = ['FeatureFit', 'CharacteristicLabel', 'CharacteristicResult', 'Measurement',
+           'measure', 'evaluate', 'characteristic_value', 'characteristic_values',
+           'fit_features', 'fit_kind', 'nominal_values']
 
 
 @dataclass(frozen=True)
@@ -51,12 +51,29 @@ class FeatureFit:
 
 
 @dataclass(frozen=True)
-class CharacteristicResult:
-    """One evaluated characteristic (SI: m or rad).
+class CharacteristicLabel:
+    """Which characteristic a result is of: the first fields of every per-characteristic
+    result (evaluated value, task uncertainty, coverage count).
 
     Attributes
     ----------
-    name, kind, unit : str
+    name, kind : str
+        As in the program (:class:`~.program.CharacteristicSpec`).
+    unit : str
+        'm' or 'rad', by the kind (:func:`~.program.characteristic_unit`).
+    """
+
+    name: str
+    kind: str
+    unit: str
+
+
+@dataclass(frozen=True)
+class CharacteristicResult(CharacteristicLabel):
+    """One evaluated characteristic (SI: m or rad), after its :class:`CharacteristicLabel`.
+
+    Attributes
+    ----------
     features : tuple of str
     nominal : float
         The characteristic of the nominal features.
@@ -68,9 +85,6 @@ class CharacteristicResult:
     note : str
     """
 
-    name: str
-    kind: str
-    unit: str
     features: tuple[str, ...]
     nominal: float
     value: float

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..arrays import FloatArray
 from ..model.geometry import Geometry
+from .evaluation import CharacteristicLabel
 from .program import Program, measure
 from .simrun import STREAM_MEASURE, part_of_machine, probe_of_machine, simulate_run, true_values
 from .taskform import stated_forms
@@ -26,12 +27,12 @@ __all__ = ['CoverageRow', 'MeasureCoverage', 'measure_coverage', 'form_rms_of']
 
 
 @dataclass(frozen=True)
-class CoverageRow:
-    """How often one characteristic's 95 % interval held the true value.
+class CoverageRow(CharacteristicLabel):
+    """How often one characteristic's 95 % interval held the true value (after its
+    :class:`~.evaluation.CharacteristicLabel`).
 
     Attributes
     ----------
-    name, kind, unit : str
     machines : int
         Machines with a value (not refused).
     inside : int
@@ -44,9 +45,6 @@ class CoverageRow:
         RMS of value - truth over the machines.
     """
 
-    name: str
-    kind: str
-    unit: str
     machines: int
     inside: int
     fraction: float

@@ -66,6 +66,7 @@ import numpy as np
 
 from ..arrays import FloatArray
 from ..model.errormodel import jacobian, random_covariance
+from .evaluation import CharacteristicLabel
 from .program import CharacteristicSpec, Program
 from .simrun import (
     CLEARANCE,
@@ -110,12 +111,12 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class CharacteristicUncertainty:
-    """Task uncertainty of one characteristic (m or rad).
+class CharacteristicUncertainty(CharacteristicLabel):
+    """Task uncertainty of one characteristic (m or rad), after its
+    :class:`~.evaluation.CharacteristicLabel`.
 
     Attributes
     ----------
-    name, kind, unit : str
     u : float
         Standard uncertainty (std of the Monte Carlo errors); one-sided kinds: std of
         their distribution on perfect features.
@@ -134,9 +135,6 @@ class CharacteristicUncertainty:
         True for form characteristics.
     """
 
-    name: str
-    kind: str
-    unit: str
     u: float
     U: float
     interval: tuple[float, float]
