@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import fields
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -20,12 +20,10 @@ from .fit_common import (
     _basis,
     _check_spot,
     _flat,
-    _form,
     _gauss_newton,
     _inputs,
     _orient_default,
     _round_material,
-    _scalar,
     _singular_values,
 )
 from .fit_linear import _hypersphere
@@ -134,6 +132,42 @@ def _loop(fn: Callable[..., _F], cls: type[_F], p: FloatArray, d: Any, **kw: Any
     return _stack(cls, fits, bshape)
 
 
+class _AxisSolution(NamedTuple):
+    """The polished solution of a single axial fit: the parameters ``x`` about the start
+    axis ``a0`` (basis ``u0``, ``v0``), the scaled centred points ``y`` (N, 3), their
+    centroid ``c`` (3,) m and rms spread ``s`` m."""
+
+    x: FloatArray
+    y: FloatArray
+    a0: FloatArray
+    u0: FloatArray
+    v0: FloatArray
+    c: FloatArray
+    s: float
+
+    def geometry(self) -> tuple[FloatArray, ...]:
+        """:func:`_axis_geometry` of the solution."""
+        return _axis_geometry(self.x, self.y, self.a0, self.u0, self.v0)
+
+
+def _fit_about_axis(fit: Callable[..., _F], cls: type[_F],
+                    start: Callable[[FloatArray, FloatArray], tuple[Any, ...] | None],
+                    finish: Callable[[_AxisSolution, float, FloatArray | None, bool | None], _F],
+                    points: Any, tip_radius: float, directions: Any, inner: bool | None,
+                    axis: Any) -> _F:
+    """The course :func:`fit_cylinder` and :func:`fit_cone` share: the inputs checked, a
+    batch fitted as a loop of single ``fit`` calls; for a single fit the starts of
+    ``start`` from every start axis, the best one polished, and ``finish(solution,
+    tip_radius, directions, inner)`` making the result."""
+    what = cls.kind
+    p, r, d = _inputs(points, tip_radius, directions, what, round_=True, inner=inner)
+    if p.ndim > 2:
+        return _loop(fit, cls, p, directions, tip_radius=r, inner=inner, axis=axis)
+    c, s, y = _prepare_round(p, what)
+    x, a0, u0, v0 = _best_start(y, d, axis, what, start)
+    return finish(_AxisSolution(x, y, a0, u0, v0, c, s), r, d, inner)
+
+
 def fit_cylinder(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
                  inner: bool | None = None, axis: Any = None) -> CylinderFit:
     """Least-squares cylinder (radial distances from the axis), tip-compensated.
@@ -146,12 +180,9 @@ def fit_cylinder(points: Any, tip_radius: float = 0.0, directions: Any = None, *
     ----------
     points : (..., N, 3) array_like, m, N >= 5, not coplanar
         Tip-centre points; a batch is fitted in a Python loop.
-    tip_radius : float, m
-    directions : (..., N, 3) array_like or None
-        Approach directions into the material: outwards from the axis means inner.
-        Needed when ``tip_radius > 0`` and ``inner`` is None.
-    inner : bool or None
-        Explicit inner (bore, True) / outer (pin, False).
+    tip_radius, directions, inner
+        The tip compensation, as in :func:`~cmm_ros.core.measure.fit_linear.fit_circle`
+        (outwards from the axis means inner); ``inner``: a bore (True) or a pin (False).
     axis : (3,) array_like or None
         Optional start direction of the axis (e.g. the nominal one).
 
@@ -159,22 +190,21 @@ def fit_cylinder(points: Any, tip_radius: float = 0.0, directions: Any = None, *
     -------
     CylinderFit
     """
-    what = 'cylinder'
-    p, r, d = _inputs(points, tip_radius, directions, what, round_=True, inner=inner)
-    if p.ndim > 2:
-        return _loop(fit_cylinder, CylinderFit, p, directions, tip_radius=r, inner=inner, axis=axis)
-    c, s, y = _prepare_round(p, what)
+    return _fit_about_axis(fit_cylinder, CylinderFit, _cylinder_from, _cylinder, points,
+                           tip_radius, directions, inner, axis)
 
-    x, a0, u0, v0 = _best_start(y, d, axis, what, _cylinder_from)
-    pa, a, _, w, t, q, dd = _axis_geometry(x, y, a0, u0, v0)
+
+def _cylinder(sol: _AxisSolution, r: float, d: FloatArray | None,
+              inner: bool | None) -> CylinderFit:
+    """The cylinder of a polished solution of :func:`_cylinder_from`."""
+    x, s = sol.x, sol.s
+    pa, a, _, _, _, q, dd = sol.geometry()
     foot = pa + (-(pa @ a)) * a
     a_out = _orient_default(a)
     dist = s * (dd - x[4])
-    inn, radius, res = _round_material(inner, d, q / dd[:, None], dist, np.asarray(s * x[4]),
-                                       r, (), what)
-    return CylinderFit(point=c + s * foot, axis=a_out, radius=_scalar(radius),
-                       residuals=np.asarray(res), form=_form(res),
-                       n=p.shape[0], tip_radius=r, inner=_scalar(inn))
+    return CylinderFit(point=sol.c + s * foot, axis=a_out,
+                       **_round_material(inner, d, q / dd[:, None], dist, np.asarray(s * x[4]),
+                                         r, (), 'cylinder'))
 
 
 def _cylinder_from(y: FloatArray, a0: FloatArray) -> tuple[Any, ...] | None:
@@ -263,12 +293,9 @@ def fit_cone(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
     ----------
     points : (..., N, 3) array_like, m, N >= 6, not coplanar
         Tip-centre points; a batch is fitted in a Python loop.
-    tip_radius : float, m
-        The tip-centre cone's radius differs by ``tip_radius / cos(theta)``.
-    directions : (..., N, 3) array_like or None
-        Approach directions into the material: outwards from the axis means inner.
-        Needed when ``tip_radius > 0`` and ``inner`` is None.
-    inner : bool or None
+    tip_radius, directions, inner
+        As for :func:`fit_cylinder`; the tip-centre cone's radius differs by
+        ``tip_radius / cos(theta)``.
     axis : (3,) array_like or None
         Optional start direction of the axis.
 
@@ -276,14 +303,14 @@ def fit_cone(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
     -------
     ConeFit
     """
-    what = 'cone'
-    p, r, d = _inputs(points, tip_radius, directions, what, round_=True, inner=inner)
-    if p.ndim > 2:
-        return _loop(fit_cone, ConeFit, p, directions, tip_radius=r, inner=inner, axis=axis)
-    c, s, y = _prepare_round(p, what)
+    return _fit_about_axis(fit_cone, ConeFit, _cone_from, _cone, points, tip_radius,
+                           directions, inner, axis)
 
-    x, a0, u0, v0 = _best_start(y, d, axis, what, _cone_from)
-    pa, a, _, _, t, q, dd = _axis_geometry(x, y, a0, u0, v0)
+
+def _cone(sol: _AxisSolution, r: float, d: FloatArray | None, inner: bool | None) -> ConeFit:
+    """The cone of a polished solution of :func:`_cone_from`."""
+    x, s = sol.x, sol.s
+    pa, a, _, _, t, q, dd = sol.geometry()
     theta = float(np.arctan(np.tan(x[5])))      # the same cone with cos(theta) > 0
     r0 = float(x[4])
     e = (dd - r0) * np.cos(theta) - t * np.sin(theta)
@@ -293,9 +320,6 @@ def fit_cone(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
     if theta < 0.0:                              # axis from the apex to the opening
         a, theta = -a, -theta
     dist = s * e
-    inn, radius, res = _round_material(inner, d, q / dd[:, None], dist, np.asarray(s * r_foot),
-                                       r, (), what, per=1.0 / np.cos(theta))
-    return ConeFit(point=c + s * foot, axis=np.asarray(a), radius=_scalar(radius),
-                   half_angle=theta, residuals=np.asarray(res),
-                   form=_form(res), n=p.shape[0], tip_radius=r,
-                   inner=_scalar(inn))
+    return ConeFit(point=sol.c + s * foot, axis=np.asarray(a), half_angle=theta,
+                   **_round_material(inner, d, q / dd[:, None], dist, np.asarray(s * r_foot),
+                                     r, (), 'cone', per=1.0 / np.cos(theta)))

@@ -248,15 +248,19 @@ def _compensate_radius(r_tc: FloatArray, inner: FloatArray, r: float,
 
 def _round_material(inner: bool | None, d: FloatArray | None, radial: FloatArray,
                     dist: FloatArray, r_tc: FloatArray, r: float, bshape: tuple[int, ...],
-                    what: str, per: Any = 1.0) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Inner flags (bshape), material radius and residuals (..., N) of a round feature.
+                    what: str, per: Any = 1.0) -> dict[str, Any]:
+    """The fields a round result shares (``radius``, ``inner``, ``residuals``, ``form``,
+    ``n``, ``tip_radius``): the inner flags (bshape), material radius and residuals
+    (..., N) of a round feature.
 
     ``dist (..., N)``: the tip-centre points' deviations from the fitted tip-centre
     surface (+ away from the centre/axis); ``r_tc``: its radius. The residuals are
     + outside the material (``-dist`` for an inner feature)."""
     inn = _radial_side(inner, d, radial, bshape, what)
     radius = _compensate_radius(r_tc, inn, r, bshape, what, per=per)
-    return inn, radius, np.asarray(np.where(inn[..., None], -dist, dist))
+    res = np.asarray(np.where(inn[..., None], -dist, dist))
+    return {'radius': _scalar(radius), 'inner': _scalar(inn), 'residuals': res,
+            'form': _form(res), 'n': res.shape[-1], 'tip_radius': r}
 
 
 def _form(res: FloatArray) -> Any:

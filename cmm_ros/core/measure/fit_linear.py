@@ -250,12 +250,13 @@ def fit_circle(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
 
     Parameters
     ----------
-    points : (..., N, 3) array_like, m, N >= 3, not collinear
+    points : (..., N, 3) array_like, m, N >= 3, not collinear in the circle's plane
         Tip-centre points.
     tip_radius : float, m
     directions : (..., N, 3) array_like or None
-        Approach directions into the material: outwards from the centre means inner.
-        Needed when ``tip_radius > 0`` and ``inner`` is None.
+        Approach directions into the material: outwards from the centre (or the axis, for
+        the other round fits) means inner. Needed when ``tip_radius > 0`` and ``inner``
+        is None.
     inner : bool or None
         Explicit inner (bore, True) / outer (boss, False); wins over ``directions``.
     plane : PlaneFit or None
@@ -291,11 +292,8 @@ def fit_circle(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
     w, dist_s, dist = _radial(a, x, s)
     radial = (w[..., 0:1] * u[..., None, :] + w[..., 1:2] * v[..., None, :]) \
         / np.where(dist_s > 0.0, dist_s, 1.0)[..., None]
-    inn, radius, res = _round_material(inner, d, radial, dist, s * x[..., 2], r, bshape, what)
     return CircleFit(centre=np.asarray(centre), normal=np.asarray(normal),
-                     radius=_scalar(radius), residuals=np.asarray(res),
-                     form=_form(res), n=p.shape[-2],
-                     tip_radius=r, inner=_scalar(inn))
+                     **_round_material(inner, d, radial, dist, s * x[..., 2], r, bshape, what))
 
 
 # ------------------------------------------------------------------------- sphere
@@ -309,12 +307,9 @@ def fit_sphere(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
     ----------
     points : (..., N, 3) array_like, m, N >= 4, not coplanar
         Tip-centre points.
-    tip_radius : float, m
-    directions : (..., N, 3) array_like or None
-        Approach directions into the material: outwards from the centre means inner.
-        Needed when ``tip_radius > 0`` and ``inner`` is None.
-    inner : bool or None
-        Explicit inner (hollow sphere, True) / outer (ball, False).
+    tip_radius, directions, inner
+        The tip compensation, as in :func:`fit_circle`; ``inner``: a hollow sphere (True)
+        or a ball (False).
 
     Returns
     -------
@@ -336,10 +331,7 @@ def fit_sphere(points: Any, tip_radius: float = 0.0, directions: Any = None, *,
     centre = c + s[..., None] * x[..., :3]
     w, dist_s, dist = _radial(y, x, s)
     radial = w / np.where(dist_s > 0.0, dist_s, 1.0)[..., None]
-    inn, radius, res = _round_material(inner, d, radial, dist, s * x[..., 3], r, bshape, what)
-    return SphereFit(centre=np.asarray(centre), radius=_scalar(radius),
-                     residuals=np.asarray(res),
-                     form=_form(res), n=p.shape[-2],
-                     tip_radius=r, inner=_scalar(inn))
+    return SphereFit(centre=np.asarray(centre),
+                     **_round_material(inner, d, radial, dist, s * x[..., 3], r, bshape, what))
 
 
