@@ -14,14 +14,7 @@ from cmm_ros.core.model.config import CmmConfig, Tolerances
 from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.errormodel import output_covariance
 from cmm_ros.core.model.kinematics import inverse
-from cmm_ros.core.uncertainty import gum
-from cmm_ros.core.uncertainty.gum_inputs import (
-    InputModelError,
-    copula_correlation,
-    input_model,
-    load_correlation,
-    validate_correlation,
-)
+from cmm_ros.core.uncertainty import gum, gum_inputs
 from cmm_ros.core.uncertainty.montecarlo import propagate
 
 DESIGN = load_config()
@@ -162,7 +155,7 @@ def test_nonlinear_case_fails_validation_for_a_real_reason():
 # ------------------------------------------------------------------ input models
 def test_rectangular_inputs_match_eps_over_sqrt3():
     nom = _nominal(P0)
-    model = input_model(DESIGN, nom, distribution='rectangular')
+    model = gum_inputs.input_model(DESIGN, nom, distribution='rectangular')
     np.testing.assert_allclose(model.sigma, DESIGN.tolerances.eps / math.sqrt(3.0))
     x = model.sample(100_000, np.random.default_rng(0))
     assert (np.abs(x - nom) <= DESIGN.tolerances.eps + 1e-18).all()
@@ -182,7 +175,7 @@ def _corr():
 def test_correlated_inputs_in_both_paths(dist):
     r = _corr()
     nom = _nominal(P0)
-    model = input_model(DESIGN, nom, distribution=dist, correlation=r)
+    model = gum_inputs.input_model(DESIGN, nom, distribution=dist, correlation=r)
     n = 200_000
     x = model.sample(n, np.random.default_rng(4))
     emp = np.corrcoef(x, rowvar=False)
@@ -202,7 +195,7 @@ def test_correlated_inputs_in_both_paths(dist):
 
 def test_copula_mapping_gives_requested_pearson_correlation():
     r = _corr()
-    rg = copula_correlation(r)
+    rg = gum_inputs.copula_correlation(r)
     assert rg[3, 6] == pytest.approx(2.0 * math.sin(math.pi * 0.8 / 6.0))
     # Pearson of uniforms from a Gaussian copula with rg is (6/pi) arcsin(rg / 2) = r
     np.testing.assert_allclose(6.0 / math.pi * np.arcsin(rg / 2.0), r, atol=1e-12)
@@ -212,28 +205,28 @@ def test_correlation_validation_names_the_problem(tmp_path):
     r = _corr()
     bad = r.copy()
     bad[0, 1] = 0.1
-    with pytest.raises(InputModelError, match='not symmetric'):
-        validate_correlation(bad)
+    with pytest.raises(gum_inputs.InputModelError, match='not symmetric'):
+        gum_inputs.validate_correlation(bad)
     bad = r.copy()
     bad[2, 2] = 2.0
-    with pytest.raises(InputModelError, match='l3 must be 1'):
-        validate_correlation(bad)
+    with pytest.raises(gum_inputs.InputModelError, match='l3 must be 1'):
+        gum_inputs.validate_correlation(bad)
     bad = np.eye(15)
     bad[0, 1] = bad[1, 0] = bad[0, 2] = bad[2, 0] = 0.9
     bad[1, 2] = bad[2, 1] = -0.9
-    with pytest.raises(InputModelError, match='positive semi-definite'):
-        validate_correlation(bad)
-    with pytest.raises(InputModelError, match='15 x 15'):
-        validate_correlation(np.eye(3))
+    with pytest.raises(gum_inputs.InputModelError, match='positive semi-definite'):
+        gum_inputs.validate_correlation(bad)
+    with pytest.raises(gum_inputs.InputModelError, match='15 x 15'):
+        gum_inputs.validate_correlation(np.eye(3))
     np.save(tmp_path / 'r.npy', r)
-    np.testing.assert_array_equal(load_correlation(tmp_path / 'r.npy'), r)
+    np.testing.assert_array_equal(gum_inputs.load_correlation(tmp_path / 'r.npy'), r)
     from cmm_ros.core.model.geometry import PARAMETER_NAMES
     csv = tmp_path / 'r.csv'
     csv.write_text(','.join(PARAMETER_NAMES) + '\n'
                    + '\n'.join(','.join(f'{v:g}' for v in row) for row in r))
-    np.testing.assert_allclose(load_correlation(csv), r)
-    with pytest.raises(InputModelError, match='does not exist'):
-        load_correlation(tmp_path / 'missing.csv')
+    np.testing.assert_allclose(gum_inputs.load_correlation(csv), r)
+    with pytest.raises(gum_inputs.InputModelError, match='does not exist'):
+        gum_inputs.load_correlation(tmp_path / 'missing.csv')
 
 
 # ------------------------------------------------------------------ Table 1
