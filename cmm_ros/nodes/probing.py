@@ -85,7 +85,7 @@ def probe_settings(values: Mapping[str, Any]) -> ProbeSettings:
                          float(values['probe.retract_distance']))
 
 
-def check_probe(values: Mapping[str, Any], config: Any = None) -> None:
+def check_probe(values: Mapping[str, Any]) -> None:
     """ValueError (naming ``probe.*``) for a probe parameter set ``TouchProbe`` refuses
     (e.g. ``probe.pretravel_mean >= probe.tip_radius``); a node's start-up check."""
     try:
