@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cmm_ros.bag.reader import bag_info, read_joint_states, read_probe_points, read_probe_poses
-from cmm_ros.bag.synthetic import write_synthetic_session
+from cmm_ros.bag.synthetic import _fractions, write_synthetic_session
 from cmm_ros.benchmarks import discover_suites
 from cmm_ros.benchmarks.scale import plate_file, write_scan_bag
 from cmm_ros.core.calibration.artifact import load_artifact
@@ -27,6 +27,14 @@ def test_block_written_bag_is_the_synthetic_session(tmp_path):
     np.testing.assert_array_equal(read_probe_poses(ref).covariance,
                                   read_probe_poses(got).covariance)
     assert bag_info(got).session_config == bag_info(ref).session_config
+
+
+@pytest.mark.parametrize('n', [1, 2, 3, 1300, 50_001])
+def test_block_fractions_are_the_linspace_of_the_whole_scan(n):
+    whole = np.linspace(0.0, 1.0, n)
+    assert np.array_equal(_fractions(np.arange(n), n), whole)
+    i = np.arange(n // 2, n)  # a block from the middle to the last sample
+    assert np.array_equal(_fractions(i, n), whole[n // 2:])
 
 
 def test_plate_file_spans_the_80_mm_square(tmp_path):

@@ -40,6 +40,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -116,51 +118,14 @@ def write_scan_bag(path: str | os.PathLike[str], n: int, *, rate_hz: float = 100
                    block: int = BLOCK) -> Path:
     """A synthetic session bag of ``n`` samples, generated and written ``block`` at a time.
 
-    The content of :func:`cmm_ros.bag.synthetic.write_synthetic_session` (the same
-    zig-zag scan, legs by inverse kinematics plus seeded noise, probe topics through
-    ``recompute``, session record), in memory bounded by ``block`` whatever ``n``.
+    :func:`cmm_ros.bag.synthetic.write_synthetic_session` (the zig-zag scan, legs by
+    inverse kinematics plus seeded noise, probe topics through ``recompute``, session
+    record) with the noise of a real session, in memory bounded by ``block`` whatever ``n``.
     """
-    from ..bag.reprocess import recompute
-    from ..bag.synthetic import _QOS
-    from ..bag.writer import BagWriter, make_session_config
-    from ..core.model.config import CmmConfig
-    from ..core.model.kinematics import inverse
-    from ..wire import cdr
-
-    if n < 1:
-        raise ValueError(f'n must be >= 1, got {n!r}')
-    cfg = CmmConfig()
-    rng = np.random.default_rng(seed)
-    session: dict[str, Any] = make_session_config(cfg, seed=seed, synthetic=True)
-    with BagWriter(path, session_config=session) as w:
-        for topic, type_name in (('/joint_states', 'sensor_msgs/msg/JointState'),
-                                 ('/probe/point', 'geometry_msgs/msg/PointStamped'),
-                                 ('/probe/pose', 'geometry_msgs/msg/PoseWithCovarianceStamped')):
-            w.add_topic(topic, type_name, _QOS)
-        for s in range(0, n, block):
-            i = np.arange(s, min(s + block, n))
-            # as numpy.linspace(0, 1, n) (scan_points): i * step, the last one exactly 1
-            t = i * (1.0 / max(n - 1, 1))
-            t[i == n - 1] = 1.0
-            pts = np.stack([0.02 * np.sin(2 * np.pi * 3 * t), 0.02 * (2 * t - 1),
-                            np.full(i.size, 0.40)], axis=1)
-            legs = inverse(pts, cfg.geometry) + rng.standard_normal((i.size, 3)) * noise_sigma
-            stamps = start_ns + np.round(i * 1e9 / rate_hz).astype(np.int64)
-            out = recompute(stamps, legs, cfg)
-            ok = out.valid
-            js = cdr.encode_joint_state(stamps, ['leg_1', 'leg_2', 'leg_3'], legs,
-                                        np.zeros((i.size, 3)))
-            pp = cdr.encode_point_stamped(stamps[ok], out.point[ok])
-            pose = cdr.encode_pose_with_covariance_stamped(stamps[ok], out.point[ok],
-                                                           out.covariance[ok])
-            published = np.cumsum(ok) - 1
-            for k, st in enumerate(stamps.tolist()):
-                w.write('/joint_states', js[k], st + latency_ns, st)
-                if ok[k]:
-                    j = int(published[k])
-                    w.write('/probe/point', pp[j], st + 2 * latency_ns, st + latency_ns)
-                    w.write('/probe/pose', pose[j], st + 2 * latency_ns, st + latency_ns)
-        return w.path
+    from ..bag.synthetic import write_synthetic_session
+    return write_synthetic_session(path, n=n, rate_hz=rate_hz, seed=seed,
+                                   noise_sigma=noise_sigma, start_ns=start_ns,
+                                   latency_ns=latency_ns, block=block)
 
 
 def write_calibration_bag(path: str | os.PathLike[str], artifact_file: Path, *,
@@ -261,8 +226,54 @@ def _measure(argv: list[str], repeats: int, ok: tuple[int, ...] = (0,)) -> dict[
             'stdout': [r['stdout'] for r in runs]}
 
 
+def _measure_files(files: tuple[Path, ...], argv: list[str], repeats: int
+                   ) -> tuple[dict[str, Any], int]:
+    """:func:`_measure` of ``cmm ARGV`` on files written for it (a bag first, its plan):
+    the figures and the bag's size, bytes; the files are deleted after, whatever happens."""
+    size = files[0].stat().st_size
+    try:
+        return _measure(argv, repeats), size
+    finally:
+        for path in files:
+            path.unlink()
+
+
 def _mb(b: float) -> float:
     return b / 1e6
+
+
+#: A column of a printed table: title, width, format spec, its value in a row.
+_Column = tuple[str, int, str, Callable[[dict[str, Any]], Any]]
+_Table = tuple[_Column, ...]
+
+#: The figures of every row: median wall time, CPU time, peak RSS.
+_FIGURES: _Table = (('time s', 8, '.2f', itemgetter('wall_s')),
+                    ('CPU s', 7, '.2f', itemgetter('cpu_s')),
+                    ('peak RSS MB', 12, '.0f', lambda row: _mb(row['peak_rss_bytes'])))
+_BAG_MB: _Column = ('bag MB', 8, '.1f', lambda row: _mb(row['bag_bytes']))
+_PLATE: _Column = ('plate', 9, '', itemgetter('plate'))
+#: The printed tables of the suite's parts.
+_CALIBRATION: _Table = (_PLATE, ('probings', 9, '', itemgetter('probings')), *_FIGURES)
+_CALIBRATION_BAG: _Table = (_PLATE, ('targets', 9, '', itemgetter('targets')), _BAG_MB,
+                            *_FIGURES)
+_REPROCESS: _Table = (('samples', 10, '', itemgetter('samples')), _BAG_MB, *_FIGURES,
+                      ('samples/s', 11, '.0f', itemgetter('samples_per_s')))
+_UNCERTAINTY: _Table = (('trials', 11, '', itemgetter('trials')), *_FIGURES,
+                        ('us/trial', 9, '.2f', lambda row: 1e6 * row['cpu_s'] / row['trials']))
+_COVERAGE: _Table = (('machines', 11, '', itemgetter('machines')), *_FIGURES)
+
+
+def _heading(say: Any, sizes: list[int], title: str, columns: _Table) -> None:
+    """The title of a part and its columns' titles (right-aligned), if it measures a size."""
+    if sizes:
+        say(title)
+        say('  ' + ' '.join(f'{name:>{width}}' for name, width, _, _ in columns))
+
+
+def _line(columns: _Table, row: dict[str, Any]) -> str:
+    """One row of a table: each column's value in its format, right-aligned."""
+    return '  ' + ' '.join(format(value(row), f'>{width}{spec}')
+                           for _, width, spec, value in columns)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -283,54 +294,31 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         Path(base).mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix='cmm_scale_', dir=base) as tmp:
         d = Path(tmp)
-        if plates:
-            say('cmm calibrate --simulate --artifact PLATE (n x n plate, 5 placements)')
-            say(f'  {"plate":>9} {"probings":>9} {"time s":>8} {"CPU s":>7} {"peak RSS MB":>12}')
+        _heading(say, plates, 'cmm calibrate --simulate --artifact PLATE (n x n plate, 5 '
+                 'placements)', _CALIBRATION)
         for n in plates:
             plate = plate_file(n, d)
             m = _measure(['calibrate', '--simulate', '--seed', '0', '--artifact', str(plate)],
                          repeats)
-            row = {'plate': f'{n}x{n}', 'n': n, 'probings': 5 * n * n, 'wall_s': m['wall_s'],
-                   'cpu_s': m['cpu_s'],
-                   'peak_rss_bytes': m['peak_rss_bytes'], 'all_wall_s': m['all_wall_s'],
-                   'all_peak_rss_bytes': m['all_peak_rss_bytes']}
+            row = {'plate': f'{n}x{n}', 'n': n, 'probings': 5 * n * n, **_figures(m)}
             out['calibration'].append(row)
-            say(f'  {row["plate"]:>9} {row["probings"]:>9} {row["wall_s"]:8.2f} '
-                f'{row["cpu_s"]:7.2f} {_mb(row["peak_rss_bytes"]):12.0f}')
-        if cal_bags:
-            say('cmm calibrate BAG --plan PLAN (recorded session: 20 samples travel + 50 '
-                'dwell per target at 1 kHz)')
-            say(f'  {"plate":>9} {"targets":>9} {"bag MB":>8} {"time s":>8} {"CPU s":>7} '
-                f'{"peak RSS MB":>12}')
+            say(_line(_CALIBRATION, row))
+        _heading(say, cal_bags, 'cmm calibrate BAG --plan PLAN (recorded session: 20 samples '
+                 'travel + 50 dwell per target at 1 kHz)', _CALIBRATION_BAG)
         for n in cal_bags:
             plate = plate_file(n, d)
             bag, plan = write_calibration_bag(d / f'session_{n}.mcap', plate)
-            size = bag.stat().st_size
-            try:
-                m = _measure(['calibrate', str(bag), '--artifact', str(plate), '--plan',
-                              str(plan)], repeats)
-            finally:
-                bag.unlink()
-                plan.unlink()
+            m, size = _measure_files((bag, plan), ['calibrate', str(bag), '--artifact',
+                                                   str(plate), '--plan', str(plan)], repeats)
             row = {'plate': f'{n}x{n}', 'n': n, 'targets': 5 * n * n, 'bag_bytes': size,
-                   'wall_s': m['wall_s'], 'cpu_s': m['cpu_s'],
-                   'peak_rss_bytes': m['peak_rss_bytes'], 'all_wall_s': m['all_wall_s'],
-                   'all_peak_rss_bytes': m['all_peak_rss_bytes']}
+                   **_figures(m)}
             out['calibration_bag'].append(row)
-            say(f'  {row["plate"]:>9} {row["targets"]:>9} {_mb(size):8.1f} '
-                f'{row["wall_s"]:8.2f} {row["cpu_s"]:7.2f} {_mb(row["peak_rss_bytes"]):12.0f}')
-        if bags:
-            say('cmm reprocess BAG (synthetic 1 kHz session: joint_states, probe/point, '
-                'probe/pose)')
-            say(f'  {"samples":>10} {"bag MB":>8} {"time s":>8} {"CPU s":>7} '
-                f'{"peak RSS MB":>12} {"samples/s":>11}')
+            say(_line(_CALIBRATION_BAG, row))
+        _heading(say, bags, 'cmm reprocess BAG (synthetic 1 kHz session: joint_states, '
+                 'probe/point, probe/pose)', _REPROCESS)
         for n in bags:
             bag = write_scan_bag(d / f'scan_{n}.mcap', n)
-            size = bag.stat().st_size
-            try:
-                m = _measure(['reprocess', str(bag), '--json'], repeats)
-            finally:
-                bag.unlink()
+            m, size = _measure_files((bag,), ['reprocess', str(bag), '--json'], repeats)
             elapsed = statistics.median(json.loads(s)['elapsed_s'] for s in m['stdout'])
             matched = [json.loads(s)['difference']['n_matched'] for s in m['stdout']]
             row = {'samples': n, 'bag_bytes': size, 'wall_s': m['wall_s'], 'cpu_s': m['cpu_s'],
@@ -339,8 +327,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    'matched': matched[0], 'all_wall_s': m['all_wall_s'],
                    'all_peak_rss_bytes': m['all_peak_rss_bytes']}
             out['reprocess'].append(row)
-            say(f'  {n:>10} {_mb(size):8.1f} {row["wall_s"]:8.2f} {row["cpu_s"]:7.2f} '
-                f'{_mb(row["peak_rss_bytes"]):12.0f} {row["samples_per_s"]:11.0f}')
+            say(_line(_REPROCESS, row))
     out.update(run_montecarlo(*mc_sizes, repeats, say))
     return out
 
@@ -369,23 +356,20 @@ def run_montecarlo(trials: list[int], machines: list[int], repeats: int,
     """Time and peak RSS of ``cmm uncertainty`` at T trials and ``cmm coverage`` at N
     machines, each its own process (medians of ``repeats``): both flat in memory."""
     out: dict[str, Any] = {'uncertainty': [], 'coverage': []}
-    if trials:
-        say('cmm uncertainty --ndig 3 --max-trials T (adaptive Monte Carlo stopped at T)')
-        say(f'  {"trials":>11} {"time s":>8} {"CPU s":>7} {"peak RSS MB":>12} {"us/trial":>9}')
+    _heading(say, trials, 'cmm uncertainty --ndig 3 --max-trials T (adaptive Monte Carlo '
+             'stopped at T)', _UNCERTAINTY)
     for t in trials:
         m = _measure(['uncertainty', '--ndig', '3', '--max-trials', str(t), '--json'],
                      repeats, ok=(0, 1))
         done = json.loads(m['stdout'][0])['monte_carlo']['trials']
         out['uncertainty'].append({'trials': done, **_figures(m)})
-        say(f'  {done:>11} {m["wall_s"]:8.2f} {m["cpu_s"]:7.2f} '
-            f'{_mb(m["peak_rss_bytes"]):12.0f} {1e6 * m["cpu_s"] / done:9.2f}')
-    if machines:
-        say('cmm coverage --machines N --calibrations 0 (N virtual machines at 15 points)')
-        say(f'  {"machines":>11} {"time s":>8} {"CPU s":>7} {"peak RSS MB":>12}')
+        say(_line(_UNCERTAINTY, out['uncertainty'][-1]))
+    _heading(say, machines, 'cmm coverage --machines N --calibrations 0 (N virtual machines '
+             'at 15 points)', _COVERAGE)
     for n in machines:
         m = _measure(['coverage', '--machines', str(n), '--calibrations', '0', '--json'],
                      repeats)
         out['coverage'].append({'machines': n, **_figures(m),
                                 'pooled': json.loads(m['stdout'][0])['before']['pooled']})
-        say(f'  {n:>11} {m["wall_s"]:8.2f} {m["cpu_s"]:7.2f} {_mb(m["peak_rss_bytes"]):12.0f}')
+        say(_line(_COVERAGE, out['coverage'][-1]))
     return out
