@@ -70,6 +70,13 @@ def _dialog(text: str, core: DmeCore, client: CoreClient, m: SimulatedMachine) -
     assert r.ok, r.report()
 
 
+def _exchange(tag: str, command: str, *replies: str) -> str:
+    """The dialog lines of one command: the client's ``tag command``, the server's
+    ``tag &``, its ``replies`` (data or ``! Error(...)``) and its ``tag %``."""
+    return ''.join([f'C: {tag} {command}\n', f'S: {tag} &\n',
+                    *(f'S: {tag} {reply}\n' for reply in replies), f'S: {tag} %\n'])
+
+
 START = 'C: 00001 StartSession()\nS: 00001 &\nS: 00001 %\nC: 00002 Home()\nS: 00002 &\nS: 00002 %\n'
 
 
@@ -95,7 +102,8 @@ def test_every_method_is_exercised() -> None:
     finally:
         core.close()
     text = ''.join(p.read_text() for p in DIALOGS.glob('*.dlg')) + Path(__file__).read_text()
-    used = set(re.findall(r"(?:C: |send\(')[E0-9]{5} ([A-Za-z]+)\(", text))
+    used = {a or b for a, b in re.findall(
+        r"(?:C: |send\(')[E0-9]{5} ([A-Za-z]+)\(|_exchange\('[E0-9]{5}', '([A-Za-z]+)\(", text)}
     assert names - used == set()
 
 
@@ -377,38 +385,23 @@ S: 00004 %
 
 def test_daemon_reports_during_motion_and_stops(sim) -> None:
     core, client, m = sim
-    _dialog(START + """C: E0030 OnMoveReportE(Time(0.1), X(), Z())
-S: E0030 &
-S: E0030 %
-C: E0031 OnMoveReportE(Time(0.2), X())
-S: E0031 &
-S: E0031 ! Error(2, 0515, "OnMoveReportE", "Daemon already exists")
-S: E0031 %
-C: 00032 ClearAllErrors()
-S: 00032 &
-S: 00032 %
-""", core, client, m)
+    _dialog(START + _exchange('E0030', 'OnMoveReportE(Time(0.1), X(), Z())')
+            + _exchange('E0031', 'OnMoveReportE(Time(0.2), X())',
+                        '! Error(2, 0515, "OnMoveReportE", "Daemon already exists")')
+            + _exchange('00032', 'ClearAllErrors()'), core, client, m)
     m.gate(True)
     client.send('00033 GoTo(X(20), Z(-420))')
     assert m.wait_moving(10)
     assert wait_lines(client, lambda ls: sum(x.startswith('E0030 #') for x in ls) >= 3, 10)
     m.gate(False)
     assert wait_lines(client, lambda ls: '00033 %' in ls, 10)
-    _dialog("""C: 00034 StopDaemon(E0030)
-S: 00034 &
-S: 00034 %
-C: 00035 StopDaemon(E0030)
-S: 00035 &
-S: 00035 ! Error(2, 0513, "StopDaemon", "Daemon does not exist")
-S: 00035 %
-C: 00036 ClearAllErrors()
-S: 00036 &
-S: 00036 %
-C: 00037 StopAllDaemons()
-S: 00037 &
-S: 00037 ! Error(1, 0512, "StopAllDaemons", "No daemons are active")
-S: 00037 %
-""", core, client, m)
+    _dialog(_exchange('00034', 'StopDaemon(E0030)')
+            + _exchange('00035', 'StopDaemon(E0030)',
+                        '! Error(2, 0513, "StopDaemon", "Daemon does not exist")')
+            + _exchange('00036', 'ClearAllErrors()')
+            + _exchange('00037', 'StopAllDaemons()',
+                        '! Error(1, 0512, "StopAllDaemons", "No daemons are active")'),
+            core, client, m)
     assert core.wait_idle(10)
     lines = list(client.received.lines)
     reports = [x for x in lines if x.startswith('E0030 #')]
@@ -419,17 +412,10 @@ S: 00037 %
     stop = lines.index('00034 %')
     assert all(not x.startswith('E0030') for x in lines[stop:])
     # a daemon survives errors and ClearAllErrors, EndSession ends it
-    _dialog("""C: E0040 OnMoveReportE(Dis(0.5), X())
-S: E0040 &
-S: E0040 %
-C: E0041 OnMoveReportE(Time(0.05), X())
-S: E0041 &
-S: E0041 ! Error(3, 0510, "OnMoveReportE", "Bad property")
-S: E0041 %
-C: 00042 ClearAllErrors()
-S: 00042 &
-S: 00042 %
-""", core, client, m)
+    _dialog(_exchange('E0040', 'OnMoveReportE(Dis(0.5), X())')
+            + _exchange('E0041', 'OnMoveReportE(Time(0.05), X())',
+                        '! Error(3, 0510, "OnMoveReportE", "Bad property")')
+            + _exchange('00042', 'ClearAllErrors()'), core, client, m)
     n0 = len(client.received.lines)
     client.send('00043 GoTo(X(0))')
     assert wait_lines(client, lambda ls: any(x.startswith('E0040 # X(0.0') for x in ls[n0:]),
