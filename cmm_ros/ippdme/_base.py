@@ -5,7 +5,8 @@ method groups (:mod:`.methods_session`, :mod:`.methods_motion`, :mod:`.methods_t
 :mod:`.methods_csy`): it holds the state the handlers read and change (the session, the
 error state, the tools and their properties, the coordinate systems, the report
 definition, the daemon), sends lines to the client and parses the common arguments.
-The queue, the threads and the transactions are :mod:`.session`'s.
+The queue, the threads and the transactions are :mod:`.session`'s. A handler names the
+I++ DME methods it serves with :func:`handles`.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from ..core.arrays import FloatArray
 from .csy import CsyChain
@@ -21,7 +23,7 @@ from .errors import ERRORS, DmeError
 from .grammar import Arg, Command, LineError, Name, Number, String, data, error_line
 from .machine import Machine
 
-__all__ = ['Daemon', 'DmeBase', 'Handler', 'Out', 'Txn']
+__all__ = ['DME_METHODS', 'Daemon', 'DmeBase', 'Handler', 'Out', 'Txn', 'handles']
 
 
 @dataclass
@@ -68,6 +70,22 @@ class Out:
 
 
 Handler = Callable[[Command, Out], None]
+_F = TypeVar('_F', bound=Callable[..., None])
+
+#: The attribute :func:`handles` sets on a handler: the I++ DME methods it serves.
+DME_METHODS = '_dme_methods'
+
+
+def handles(*methods: str) -> Callable[[_F], _F]:
+    """Mark a method group's handler ``(self, cmd, out)`` as the one of ``methods``.
+
+    The core's handler table (:meth:`cmm_ros.ippdme.session.DmeCore._handler_table`)
+    is every handler so marked, by the I++ DME method names given here.
+    """
+    def mark(fn: _F) -> _F:
+        setattr(fn, DME_METHODS, methods)
+        return fn
+    return mark
 
 
 class DmeBase:

@@ -4,7 +4,8 @@ The protocol core (:mod:`.session`) works in the I++ units and systems (mm, s, t
 current coordinate system); a Machine works in the stack's: metres and seconds in
 ``cmm_frame`` (z down, away from the frame), positions are the tool (tip-ball) centre.
 Implementations: :class:`cmm_ros.ippdme.simulated.SimulatedMachine` (tests, benchmarks)
-and the ROS one in :mod:`cmm_ros.nodes.ippdme_server` (through the stack's topics).
+and the ROS one in :mod:`cmm_ros.nodes.ippdme_server` (through the stack's topics), both
+on :class:`MachineBase` (the properties of the protocol).
 
 A Machine method that fails raises :class:`MachineError` with the protocol error code
 to answer (1008 target out of volume, 1006 surface not found, 2500 limit reached
@@ -21,7 +22,7 @@ from typing import Protocol, runtime_checkable
 
 from ..core.arrays import FloatArray
 
-__all__ = ['Machine', 'MachineError', 'MotionAborted', 'PropLimits', 'PtMeasHit',
+__all__ = ['Machine', 'MachineBase', 'MachineError', 'MotionAborted', 'PropLimits', 'PtMeasHit',
            'PtMeasRequest', 'ToolLimits']
 
 
@@ -141,3 +142,40 @@ class Machine(Protocol):
     def clear_abort(self) -> None:
         """Allow motion again after :meth:`abort`."""
         ...
+
+
+class MachineBase:
+    """The properties of the :class:`Machine` protocol, from what a machine is built with.
+
+    Parameters
+    ----------
+    tip_radius : float, m
+        The tip-ball radius a report gives as ``ER()``.
+    limits : ToolLimits
+        The tool properties' Def/Min/Max it supports (SI).
+
+    Attributes
+    ----------
+    _homed : bool
+        Whether it has been homed: False until its ``home()`` sets it.
+    """
+
+    def __init__(self, tip_radius: float, limits: ToolLimits):
+        self._tip_radius = float(tip_radius)
+        self._limits = limits
+        self._homed = False
+
+    @property
+    def tip_radius(self) -> float:
+        """Tip-ball radius, m."""
+        return self._tip_radius
+
+    @property
+    def tool_limits(self) -> ToolLimits:
+        """Def/Min/Max of GoToPar and PtMeasPar."""
+        return self._limits
+
+    @property
+    def homed(self) -> bool:
+        """Whether the machine has been homed."""
+        return self._homed

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from ._base import DmeBase, Out
+from ._base import DmeBase, Out, handles
 from .csy import CHAIN, Transformation
 from .errors import DmeError
 from .grammar import Command, fmt_number
@@ -26,6 +26,7 @@ class CsyMethods(DmeBase):
     # from MotionMethods (the daemon)
     _daemon_shift: Callable[[], None]
 
+    @handles('SetCoordSystem')
     def _set_coord_system(self, cmd: Command, out: Out) -> None:
         if len(cmd.args) != 1:
             raise DmeError(502, 'SetCoordSystem takes one system')
@@ -36,10 +37,12 @@ class CsyMethods(DmeBase):
         self.csy.active = name
         self._daemon_shift()
 
+    @handles('GetCoordSystem')
     def _get_coord_system(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         out.data(f'CoordSystem({self.csy.active})')
 
+    @handles('SetCsyTransformation')
     def _set_csy_transformation(self, cmd: Command, out: Out) -> None:
         if len(cmd.args) != 7:
             raise DmeError(502, 'SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)')
@@ -55,6 +58,7 @@ class CsyMethods(DmeBase):
         if name in CHAIN:
             self._daemon_shift()
 
+    @handles('GetCsyTransformation')
     def _get_csy_transformation(self, cmd: Command, out: Out) -> None:
         if len(cmd.args) != 1:
             raise DmeError(502, 'GetCsyTransformation takes one system')

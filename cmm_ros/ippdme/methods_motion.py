@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from ..core.arrays import FloatArray
-from ._base import Daemon, DmeBase, Out
+from ._base import Daemon, DmeBase, Out, handles
 from .csy import frame_dir_to_machine, frame_to_machine, machine_dir_to_frame, machine_to_frame
 from .errors import DmeError
 from .grammar import Call, Command, Name, data, fmt_number, is_event_tag
@@ -29,7 +29,8 @@ _MIN_DAEMON_PERIOD = 0.1  # s: at most 10 lines per second
 
 
 class MotionMethods(DmeBase):
-    """Home, IsHomed, the user enable, Get, GoTo, PtMeas, OnPtMeasReport and the daemon."""
+    """Home, the user enable, Get, GoTo, PtMeas, OnPtMeasReport and the daemon (IsHomed
+    and IsUserEnabled are :data:`.methods_session.STATE_QUERIES`)."""
 
     # ================================================================ positions
     def _position_machine(self) -> FloatArray:
@@ -78,6 +79,7 @@ class MotionMethods(DmeBase):
         return tuple(names)
 
     # ================================================================ machine
+    @handles('Home')
     def _home(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         self.user_enabled = False
@@ -96,22 +98,17 @@ class MotionMethods(DmeBase):
         with self._lock:
             self._running_motion = on
 
-    def _is_homed(self, cmd: Command, out: Out) -> None:
-        self._no_args(cmd)
-        out.data(f'IsHomed({int(self.machine.homed)})')
-
+    @handles('EnableUser')
     def _enable_user(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         self.user_enabled = True
 
+    @handles('DisableUser')
     def _disable_user(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         self.user_enabled = False
 
-    def _is_user_enabled(self, cmd: Command, out: Out) -> None:
-        self._no_args(cmd)
-        out.data(f'IsUserEnabled({int(self.user_enabled)})')
-
+    @handles('Get')
     def _get(self, cmd: Command, out: Out) -> None:
         for a in cmd.args:
             if isinstance(a, Call) and a.name == 'R':
@@ -162,6 +159,7 @@ class MotionMethods(DmeBase):
     def _prop(self, block: str, name: str) -> float:
         return self._props[self.tool][(block, name)]
 
+    @handles('GoTo')
     def _goto(self, cmd: Command, out: Out) -> None:
         axes, _ = self._axes(cmd, ijk_ok=False)
         self._check_tool_defined()
@@ -172,6 +170,7 @@ class MotionMethods(DmeBase):
                           self._prop('GoToPar', 'Accel') / 1000.0)
         self._commanded = target
 
+    @handles('PtMeas')
     def _ptmeas(self, cmd: Command, out: Out) -> None:
         axes, ijk = self._axes(cmd, ijk_ok=True)
         if self.tool == 'NoTool':
@@ -210,6 +209,7 @@ class MotionMethods(DmeBase):
                                                                         dtype=float)))
         out.data(self._item_values(self.report_items, centre, direction))
 
+    @handles('OnPtMeasReport')
     def _on_ptmeas_report(self, cmd: Command, out: Out) -> None:
         for a in cmd.args:
             if isinstance(a, Call) and a.name in ('Q', 'R'):
@@ -218,6 +218,7 @@ class MotionMethods(DmeBase):
         self.report_items = items
 
     # ================================================================ daemons
+    @handles('OnMoveReportE')
     def _on_move_report(self, cmd: Command, out: Out) -> None:
         period: float | None = None
         distance: float | None = None
@@ -293,6 +294,7 @@ class MotionMethods(DmeBase):
             self._daemon = None
         return d
 
+    @handles('StopDaemon')
     def _stop_daemon(self, cmd: Command, out: Out) -> None:
         if len(cmd.args) != 1 or not isinstance(cmd.args[0], Name) \
                 or not is_event_tag(cmd.args[0].name):
@@ -303,6 +305,7 @@ class MotionMethods(DmeBase):
                 raise DmeError(513, f'no daemon {tag}')
             self._stop_daemon_locked()
 
+    @handles('StopAllDaemons')
     def _stop_all_daemons(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         with self._lock:

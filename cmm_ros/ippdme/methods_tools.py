@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ._base import DmeBase, Out
+from ._base import DmeBase, Out, handles
 from .errors import DmeError
 from .grammar import Call, Command, fmt_number
 
@@ -58,11 +58,13 @@ class ToolMethods(DmeBase):
             raise DmeError(1502, f'no tool {name!r}')
         return name
 
+    @handles('EnumTools')
     def _enum_tools(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         for t in TOOLS:
             out.data(f'"{t}"')
 
+    @handles('FindTool')
     def _find_tool(self, cmd: Command, out: Out) -> None:
         name = self._string_arg(cmd)
         try:
@@ -71,6 +73,7 @@ class ToolMethods(DmeBase):
             self.found_tool = 'UnDefTool'
             raise
 
+    @handles('ChangeTool')
     def _change_tool(self, cmd: Command, out: Out) -> None:
         name = self._string_arg(cmd)
         if name == 'BaseTool':
@@ -79,12 +82,14 @@ class ToolMethods(DmeBase):
         self._reset_tool(self.tool)
         self._daemon_shift()
 
+    @handles('SetTool')
     def _set_tool(self, cmd: Command, out: Out) -> None:
         name = self._string_arg(cmd)
         if name == 'BaseTool':
             raise DmeError(509, 'SetTool to BaseTool')
         self.tool = self._known_tool(name)
 
+    @handles('GetChangeToolAction')
     def _change_tool_action(self, cmd: Command, out: Out) -> None:
         self._known_tool(self._string_arg(cmd))
         z = fmt_number(0.0)
@@ -118,6 +123,7 @@ class ToolMethods(DmeBase):
                 return fmt_number(values[suffix])
         raise DmeError(510, f'no property {full}')
 
+    @handles('GetProp', 'GetPropE')
     def _get_prop(self, cmd: Command, out: Out) -> None:
         if not cmd.args:
             raise DmeError(502, f'{cmd.name} needs at least one property')
@@ -129,6 +135,7 @@ class ToolMethods(DmeBase):
             parts.append(f'{a.name}({self._prop_value(tool, rest, a.name)})')
         out.data(', '.join(parts))
 
+    @handles('SetProp')
     def _set_prop(self, cmd: Command, out: Out) -> None:
         if not cmd.args:
             raise DmeError(502, 'SetProp needs at least one property')
@@ -184,10 +191,12 @@ class ToolMethods(DmeBase):
             raise DmeError(502, f'{cmd.name} takes one node, e.g. {cmd.name}(Tool.PtMeasPar())')
         return cmd.args[0].name
 
+    @handles('EnumProp')
     def _enum_prop(self, cmd: Command, out: Out) -> None:
         for n, t in self._enum_node(self._enum_arg(cmd)):
             out.data(f'"{n}", "{t}"')
 
+    @handles('EnumAllProp')
     def _enum_all_prop(self, cmd: Command, out: Out) -> None:
         root = self._enum_arg(cmd)
         lines: list[tuple[str, str]] = []

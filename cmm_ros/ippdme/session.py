@@ -43,7 +43,7 @@ import traceback
 from collections import deque
 from collections.abc import Callable
 
-from ._base import Handler, Out, Txn
+from ._base import DME_METHODS, Handler, Out, Txn, handles
 from .errors import ERRORS, DmeError
 from .grammar import (
     SERVER_TAG,
@@ -387,6 +387,7 @@ class DmeCore(SessionMethods, MotionMethods, ToolMethods, CsyMethods):
                     self._abort_pending()
 
     # ================================================================ abort
+    @handles('AbortE')
     def _abort(self, cmd: Command, out: Out) -> None:
         self._no_args(cmd)
         with self._cond:
@@ -409,22 +410,11 @@ class DmeCore(SessionMethods, MotionMethods, ToolMethods, CsyMethods):
 
     # ================================================================ handlers
     def _handler_table(self) -> dict[str, Handler]:
-        return {
-            'StartSession': self._start_session, 'EndSession': self._end_session,
-            'GetDMEVersion': self._version, 'GetMachineClass': self._machine_class,
-            'GetErrStatusE': self._err_status, 'GetXtdErrStatus': self._xtd_err_status,
-            'ClearAllErrors': self._clear_all_errors, 'GetErrorInfo': self._error_info,
-            'StopDaemon': self._stop_daemon, 'StopAllDaemons': self._stop_all_daemons,
-            'Home': self._home, 'IsHomed': self._is_homed, 'EnableUser': self._enable_user,
-            'DisableUser': self._disable_user, 'IsUserEnabled': self._is_user_enabled,
-            'Get': self._get, 'GoTo': self._goto, 'PtMeas': self._ptmeas,
-            'OnPtMeasReport': self._on_ptmeas_report, 'OnMoveReportE': self._on_move_report,
-            'EnumTools': self._enum_tools, 'FindTool': self._find_tool,
-            'ChangeTool': self._change_tool, 'SetTool': self._set_tool,
-            'GetChangeToolAction': self._change_tool_action, 'GetProp': self._get_prop,
-            'GetPropE': self._get_prop, 'SetProp': self._set_prop, 'EnumProp': self._enum_prop,
-            'EnumAllProp': self._enum_all_prop, 'SetCoordSystem': self._set_coord_system,
-            'GetCoordSystem': self._get_coord_system,
-            'SetCsyTransformation': self._set_csy_transformation,
-            'GetCsyTransformation': self._get_csy_transformation, 'AbortE': self._abort,
-        }
+        """Every handler of the method groups, by the I++ DME method it serves
+        (:func:`~._base.handles`)."""
+        table: dict[str, Handler] = {}
+        for cls in reversed(type(self).__mro__):
+            for attr, fn in vars(cls).items():
+                for method in getattr(fn, DME_METHODS, ()):
+                    table[method] = getattr(self, attr)
+        return table

@@ -19,7 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.arrays import FloatArray
-from .machine import MachineError, MotionAborted, PropLimits, PtMeasHit, PtMeasRequest, ToolLimits
+from .machine import (
+    MachineBase,
+    MachineError,
+    MotionAborted,
+    PropLimits,
+    PtMeasHit,
+    PtMeasRequest,
+    ToolLimits,
+)
 
 __all__ = ['SimulatedMachine', 'SimSphere', 'SimPlane', 'default_limits']
 
@@ -55,7 +63,7 @@ def default_limits() -> ToolLimits:
         retract=PropLimits(0.001, -1.0, 0.010))
 
 
-class SimulatedMachine:
+class SimulatedMachine(MachineBase):
     """See the module docstring.
 
     Parameters
@@ -84,17 +92,15 @@ class SimulatedMachine:
             raise ValueError(f'tip_radius must be > 0 m, got {tip_radius}')
         if noise_sigma > 0 and rng is None:
             raise ValueError('noise_sigma > 0 needs an explicit rng')
+        super().__init__(tip_radius, default_limits())
         self.spheres = tuple(spheres)
         self.planes = tuple(planes)
-        self._tip_radius = float(tip_radius)
         self.lower = np.asarray(lower, dtype=float)
         self.upper = np.asarray(upper, dtype=float)
         self.home_position = np.asarray(home_position, dtype=float)
         self._pos = np.asarray(start, dtype=float).copy()
-        self._homed = False
         self.noise_sigma = float(noise_sigma)
         self.rng = rng
-        self._limits = default_limits()
         self._lock = threading.Lock()
         self._aborted = threading.Event()
         self._gated = False
@@ -105,18 +111,6 @@ class SimulatedMachine:
         self.fail_home = False
 
     # -------------------------------------------------------------- Machine protocol
-    @property
-    def tip_radius(self) -> float:
-        return self._tip_radius
-
-    @property
-    def tool_limits(self) -> ToolLimits:
-        return self._limits
-
-    @property
-    def homed(self) -> bool:
-        return self._homed
-
     def position(self) -> FloatArray:
         with self._lock:
             return self._pos.copy()
