@@ -26,16 +26,22 @@ from cmm_ros.nodes import registry
 EXECUTABLES = (*registry.executables(), 'cmm')
 
 
+#: The package's base classes of nodes (``cmm_ros.nodes.node_base``): not nodes themselves,
+#: a subclass of one is a node as a ``Node`` subclass is.
+NODE_BASES = {'StackNode'}
+
+
 def _defined_nodes() -> set[tuple[str, str]]:
-    """(module, class) of every top-level ``Node`` subclass in the package, read from the
-    source (no import: a module the registry forgot is found even if it cannot import)."""
+    """(module, class) of every top-level ``Node`` (or node base) subclass in the package,
+    read from the source (no import: a module the registry forgot is found even if it
+    cannot import)."""
     found = set()
     for path in sorted((REPO / 'cmm_ros').rglob('*.py')):
         module = '.'.join(path.relative_to(REPO).with_suffix('').parts)
         for stmt in ast.parse(path.read_text()).body:
-            if isinstance(stmt, ast.ClassDef) and any(
-                    (isinstance(b, ast.Name) and b.id == 'Node')
-                    or (isinstance(b, ast.Attribute) and b.attr == 'Node') for b in stmt.bases):
+            if isinstance(stmt, ast.ClassDef) and stmt.name not in NODE_BASES and any(
+                    (b.id if isinstance(b, ast.Name) else getattr(b, 'attr', None))
+                    in {'Node', *NODE_BASES} for b in stmt.bases):
                 found.add((module, stmt.name))
     return found
 

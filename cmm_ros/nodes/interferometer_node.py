@@ -31,12 +31,11 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped
-from rclpy.node import Node
 from sensor_msgs.msg import JointState, PointCloud2
 
 from ..core.model.config import CmmConfig
@@ -62,13 +61,17 @@ from ..wire import shown
 from . import diagnostics as diag
 from .batch import BlockError, pack_legs_cdr
 from .messages import joint_state, point_from_msg
+from .node_base import StackNode
 from .params import NodeParameters, ParamSpec, geometry_specs, workpiece_parameter
 from .probing import check_probe, touch_probe, trigger_message, unpack_request
 from .qos import DEFAULT_DEPTH, command_qos, data_qos
+from .runner import node_main
 
 __all__ = ['InterferometerNode', 'main', 'node_specs']
 
 NAME = 'interferometer_node'
+#: What ``interferometer_node --help`` says it does.
+DESCRIPTION = 'Simulated 3-head laser interferometer of the tripod CMM.'
 
 #: A jump of the node (wall) clock against the steady clock larger than this is a step.
 CLOCK_STEP_NS = 50_000_000
@@ -164,20 +167,13 @@ def _check(values: Mapping[str, Any], config: CmmConfig) -> None:
     check_probe(values)
 
 
-class InterferometerNode(Node):
-    """Simulated driver; see the module docstring.
-
-    Parameters
-    ----------
-    **kwargs
-        Passed to ``rclpy.node.Node`` (``context``, ``parameter_overrides``,
-        ``namespace``...).
-    """
+class InterferometerNode(StackNode):
+    """Simulated driver; see the module docstring (and :class:`.StackNode` for the
+    construction)."""
 
     def __init__(self, node_name: str = NAME, **kwargs: Any):
-        super().__init__(node_name, **kwargs)
-        self.params = NodeParameters(self, node_specs(), check=_check,
-                                     on_change=self._apply_live)
+        super().__init__(node_name, node_specs(), check=_check, on_change=self._apply_live,
+                         **kwargs)
         v = self.params.values
         self.rate_hz = float(v['rate_hz'])
         self.seed = int(v['simulator.seed'])
@@ -199,6 +195,9 @@ class InterferometerNode(Node):
             self._pub_block = self.create_publisher(PointCloud2, 'joint_states_block',
                                                     data_qos(v['qos.block_depth']))
         self._check_guard = self._target_guard(self.params)
+        #: targets taken, and those refused (:meth:`_refuse_target`)
+        self.targets = 0
+        self.targets_ignored = 0
         self._sub = self.create_subscription(PointStamped, 'target/accepted', self._on_target,
                                              command_qos())
         self._setup_probing(v)
@@ -220,8 +219,6 @@ class InterferometerNode(Node):
         #: or counted in samples_skipped (0 before the first).
         self.last_stamp_ns = 0
         self.samples_invalid = 0
-        self.targets = 0
-        self.targets_ignored = 0
         self._interruptions_seen = 0
         self.diagnostics = diag.Diagnostics(self, v['hardware_id'], self._status,
                                             configured_rate=self.rate_hz)
@@ -543,11 +540,8 @@ class InterferometerNode(Node):
         return out
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Console script ``interferometer_node``."""
-    from . import run_node
-    return run_node(InterferometerNode, args, prog=NAME,
-                    description='Simulated 3-head laser interferometer of the tripod CMM.')
+#: Console script ``interferometer_node``.
+main = node_main(InterferometerNode, NAME, DESCRIPTION)
 
 
 if __name__ == '__main__':

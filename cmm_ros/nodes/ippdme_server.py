@@ -34,7 +34,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -45,24 +46,23 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from ..core.arrays import FloatArray
-from ..ippdme.machine import (
-    MachineError,
-    MotionAborted,
-    PropLimits,
-    PtMeasHit,
-    PtMeasRequest,
-    ToolLimits,
-)
+from ..ippdme import MachineError, MotionAborted, PtMeasHit, PtMeasRequest
+from ..ippdme.machine import MachineBase, PropLimits, ToolLimits
 from ..ippdme.server import DmeServer, is_loopback
 from ..ippdme.session import DmeCore
 from . import diagnostics as diag
 from .messages import CMM_FRAME, ns_to_stamp, point_from_msg, stamp_to_ns
-from .params import NodeParameters, ParameterError, ParamSpec
+from .node_base import StackNode, subscribe
+from .params import ParameterError, ParamSpec
 from .qos import command_qos, data_qos
+from .runner import node_main
 
 __all__ = ['IppdmeServerNode', 'RosMachine', 'main', 'node_specs', 'TRANSCRIPT_TOPIC']
 
 NAME = 'ippdme_server'
+#: What ``ippdme_server --help`` says it does.
+DESCRIPTION = ('I++ DME 1.4.3 server (TCP, default 127.0.0.1:1294) driving '
+               'the stack through target/request and probe/request.')
 TRANSCRIPT_TOPIC = 'ippdme/transcript'
 #: Default home position of the tool centre, cmm_frame m: on the envelope's axis, 10 mm
 #: from its frame-side face (clear of a part at the envelope centre).
@@ -104,7 +104,7 @@ def node_specs() -> list[ParamSpec]:
     ]
 
 
-class RosMachine:
+class RosMachine(MachineBase):
     """The :class:`~cmm_ros.ippdme.machine.Machine` of the live stack, through its topics.
 
     Parameters
@@ -147,32 +147,25 @@ class RosMachine:
         self._last_stamp = 0
         self._aborted = False
         self._moving_target: FloatArray | None = None
-        self._homed = False
         #: the last refusal (reason and numbers), for /diagnostics
         self.last_refusal = ''
         self.refusals = 0
         #: called with (reason, detail) for every refusal by the guard
         self.on_refusal: Any = None
-        self._limits = ToolLimits(
+        super().__init__(self.r_eff, ToolLimits(
             goto_speed=PropLimits(self.max_speed, self.max_speed, self.max_speed),
             goto_accel=PropLimits(0.0, 0.0, 0.0),
             ptmeas_speed=PropLimits(self.probe_speed, self.probe_speed, self.probe_speed),
             ptmeas_accel=PropLimits(0.0, 0.0, 0.0),
             approach=PropLimits(self.a0, 0.0, self.a0),
             search=PropLimits(self.s0, 1e-6, self.s0),
-            retract=PropLimits(self.r0, self.r0, self.r0))
+            retract=PropLimits(self.r0, self.r0, self.r0)))
         self._target_pub = node.create_publisher(PointStamped, 'target/request', command_qos())
         self._probe_pub = node.create_publisher(PointCloud2, 'probe/request', command_qos())
-        node.create_subscription(PointStamped, 'probe/point', self._on_point, data_qos())
-        node.create_subscription(PointStamped, 'target/accepted', self._on_target_accepted,
-                                 command_qos())
-        node.create_subscription(DiagnosticStatus, 'target/rejected', self._on_rejected,
-                                 command_qos())
-        node.create_subscription(PointCloud2, 'probe/accepted', self._on_probe_accepted,
-                                 command_qos())
-        node.create_subscription(PointCloud2, 'probe/trigger', self._on_trigger, data_qos())
-        node.create_subscription(PoseWithCovarianceStamped, 'probe/contact', self._on_contact,
-                                 data_qos())
+        subscribe(node, {'probe/point': self._on_point, 'target/accepted': self._on_target_accepted,
+                         'target/rejected': self._on_rejected,
+                         'probe/accepted': self._on_probe_accepted,
+                         'probe/trigger': self._on_trigger, 'probe/contact': self._on_contact})
 
     # ------------------------------------------------------------------ subscriptions
     def _on_point(self, msg: PointStamped) -> None:
@@ -246,6 +239,20 @@ class RosMachine:
                 self._trigger_stamps.discard(trig[0])
                 self._contacts.pop(trig[0], None)
 
+    @contextmanager
+    def _request(self) -> Iterator[tuple[FloatArray, int]]:
+        """One request to the stack: yields the start position (3,) m and a new request
+        stamp (ns); MotionAborted while aborted; the stamp's answers forgotten after it."""
+        start = self.position()
+        stamp = self._stamp()
+        try:
+            with self._cond:
+                if self._aborted:
+                    raise MotionAborted('aborted')
+            yield start, stamp
+        finally:
+            self._forget(stamp)
+
     def _wait(self, cond: Any, timeout: float, abortable: bool = True) -> bool:
         """Wait for ``cond()`` under the lock; MotionAborted when aborted (if abortable)."""
         deadline = time.monotonic() + timeout
@@ -293,18 +300,6 @@ class RosMachine:
         return float(np.linalg.norm(b - a)) / self.max_speed * 2.0 + self.motion_timeout
 
     # ------------------------------------------------------------------ Machine protocol
-    @property
-    def tip_radius(self) -> float:
-        return self.r_eff
-
-    @property
-    def tool_limits(self) -> ToolLimits:
-        return self._limits
-
-    @property
-    def homed(self) -> bool:
-        return self._homed
-
     def position(self) -> FloatArray:
         with self._cond:
             if self._point is None:
@@ -317,12 +312,7 @@ class RosMachine:
 
     def goto(self, target: FloatArray, speed: float, accel: float) -> None:
         t = np.asarray(target, dtype=float)
-        start = self.position()
-        stamp = self._stamp()
-        try:
-            with self._cond:
-                if self._aborted:
-                    raise MotionAborted('aborted')
+        with self._request() as (start, stamp):
             msg = PointStamped()
             msg.header.stamp = ns_to_stamp(stamp)
             msg.header.frame_id = CMM_FRAME
@@ -350,8 +340,6 @@ class RosMachine:
             finally:
                 with self._cond:
                     self._moving_target = None
-        finally:
-            self._forget(stamp)
 
     def ptmeas(self, request: PtMeasRequest) -> PtMeasHit:
         from .probing import request_message
@@ -362,12 +350,7 @@ class RosMachine:
         s = min(max(float(request.search), 1e-6), self.s0)
         surface = n_ + (a - self.a0 - self.r) * v      # the stack's nominal surface point
         approach = n_ + a * v                           # = surface + v (r + a0)
-        start = self.position()
-        stamp = self._stamp()
-        try:
-            with self._cond:
-                if self._aborted:
-                    raise MotionAborted('aborted')
+        with self._request() as (start, stamp):
             self._probe_pub.publish(request_message(stamp, surface[None], v[None]))
             self._await_verdict(stamp, 'probing point')
             bound = (self._travel_time(start, approach) + (self.a0 + self.s0) / self.probe_speed
@@ -406,8 +389,6 @@ class RosMachine:
                 raise MachineError(1006, f'contact {travel * 1e3:.6f} mm from the approach '
                                          f'point, beyond approach + search {(a + s) * 1e3:.6f} mm')
             return PtMeasHit(centre, v)
-        finally:
-            self._forget(stamp)
 
     def abort(self) -> None:
         with self._cond:
@@ -427,13 +408,9 @@ class RosMachine:
             self._aborted = False
 
 
-class IppdmeServerNode(Node):
-    """The I++ DME server node; see the module docstring.
-
-    Parameters
-    ----------
-    **kwargs
-        Passed to ``rclpy.node.Node``.
+class IppdmeServerNode(StackNode):
+    """The I++ DME server node; see the module docstring (and :class:`.StackNode` for the
+    construction).
 
     Raises
     ------
@@ -442,8 +419,7 @@ class IppdmeServerNode(Node):
     """
 
     def __init__(self, node_name: str = NAME, **kwargs: Any):
-        super().__init__(node_name, **kwargs)
-        self.params = NodeParameters(self, node_specs())
+        super().__init__(node_name, node_specs(), **kwargs)
         v = self.params.values
         self.machine = RosMachine(self, v, max_speed=float(v['ippdme.max_speed']),
                                   verdict_timeout=float(v['ippdme.verdict_timeout']),
@@ -520,12 +496,8 @@ class IppdmeServerNode(Node):
         super().destroy_node()
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Console script ``ippdme_server``."""
-    from . import run_node
-    return run_node(IppdmeServerNode, args, prog=NAME,
-                    description='I++ DME 1.4.3 server (TCP, default 127.0.0.1:1294) driving '
-                                'the stack through target/request and probe/request.')
+#: Console script ``ippdme_server``.
+main = node_main(IppdmeServerNode, NAME, DESCRIPTION)
 
 
 if __name__ == '__main__':

@@ -27,7 +27,7 @@ solution), ``singular`` (covariance undefined).
 Per-message work: a :class:`~cmm_ros.core.model.errormodel.KinematicsModel` (the
 configuration's parameter covariance plus the reading noise, joint and leg offsets,
 per-leg constants) is built once per configuration (start and valid live changes) by
-:func:`~cmm_ros.core.model.config.published_model`, the factory ``cmm reprocess`` uses
+:func:`~cmm_ros.core.model.kinematics_model.published_model`, the factory ``cmm reprocess`` uses
 too; a sample goes through its scalar path
 ``solve_one`` (Python floats, no numpy call), about 7 us instead of ~0.65 ms through
 the generic batch functions with N = 1 (docs/performance.md).
@@ -56,17 +56,15 @@ or learned from the stream), per-sample and batched.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from rclpy.clock import ROSClock
-from rclpy.node import Node
 from sensor_msgs.msg import JointState, PointCloud2
 
-from ..core.model.config import published_model
 from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, STATUS_NAMES
+from ..core.model.kinematics_model import published_model
 from ..wire.cdr import CloudEncoder
 from . import diagnostics as diag
 from .batch import (
@@ -86,14 +84,19 @@ from .messages import (
     ns_to_stamp,
     pose_with_covariance,
 )
+from .node_base import StackNode
 from .params import NodeParameters, ParamSpec
 from .probing import OUTCOMES, check_probe, normal_quaternion, touch_probe, unpack_trigger
 from .qos import DEFAULT_DEPTH, data_qos
+from .runner import node_main
 from .sequence import StampGrid
 
 __all__ = ['KinematicsNode', 'main', 'node_specs', 'REFUSAL_REASONS']
 
 NAME = 'kinematics_node'
+#: What ``kinematics_node --help`` says it does.
+DESCRIPTION = ('Forward kinematics with 15-parameter covariance of the tripod CMM: '
+               'joint_states -> probe/point, probe/pose.')
 
 #: A matched leg stream silent this long (s) is a WARN on /diagnostics: the stream runs at
 #: hundreds of Hz, so two status periods without a message is a fault, not a lull (a
@@ -167,19 +170,19 @@ def node_specs() -> list[ParamSpec]:
     ]
 
 
-class KinematicsNode(Node):
-    """Forward kinematics and covariance per sample; see the module docstring.
+def _check(values: Any, config: Any) -> None:
+    """The node's own check of a parameter set: its ``probe.*`` (the configuration, which
+    holds the tolerance, goes to the model and nowhere else)."""
+    check_probe(values)
 
-    Parameters
-    ----------
-    **kwargs
-        Passed to ``rclpy.node.Node``.
-    """
+
+class KinematicsNode(StackNode):
+    """Forward kinematics and covariance per sample; see the module docstring (and
+    :class:`.StackNode` for the construction)."""
 
     def __init__(self, node_name: str = NAME, **kwargs: Any):
-        super().__init__(node_name, **kwargs)
-        self.params = NodeParameters(self, node_specs(), check=check_probe,
-                                     on_change=self._configure)
+        super().__init__(node_name, node_specs(), check=_check, on_change=self._configure,
+                         **kwargs)
         v = self.params.values
         self.frame_id = str(v['frame_id'])
         self._configure(self.params)
@@ -556,12 +559,8 @@ class KinematicsNode(Node):
         super().destroy_node()
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Console script ``kinematics_node``."""
-    from . import run_node
-    return run_node(KinematicsNode, args, prog=NAME,
-                    description='Forward kinematics with 15-parameter covariance of the '
-                                'tripod CMM: joint_states -> probe/point, probe/pose.')
+#: Console script ``kinematics_node``.
+main = node_main(KinematicsNode, NAME, DESCRIPTION)
 
 
 if __name__ == '__main__':

@@ -45,7 +45,6 @@ docs/nodes.md); ``session_recorder`` runs through the shared
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import stat
 import sys
@@ -66,16 +65,24 @@ from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter, in_use
 from ..wire import topic_types
 from . import MainHooks, run_node
+from .node_base import message_class
 from .params import ParameterError, ParamSpec
 from .qos import DEFAULT_DEPTH
 from .rclpy_adapter import MESSAGE_INFO_EXECUTOR, AdapterError, QueuedTaker, rcl_error
 from .sequence import SequenceGaps, publisher_gids
-from .tool_params import ToolParameters, add_spec_options, spec_overrides, spec_values
+from .tool_params import ToolParameters, spec_overrides, spec_parser, spec_values
 
 __all__ = ['SessionRecorder', 'DEFAULT_TOPICS', 'STACK_TOPIC_TYPES', 'main', 'parse_topics',
            'node_specs', 'cli_overrides']
 
 NAME = 'session_recorder'
+#: What ``session_recorder --help`` says it does, and its exit statuses.
+DESCRIPTION = ('Record the stack\'s topics (raw CDR) to a rosbag2-compatible MCAP file. '
+               'Every option is also a ROS parameter: session_recorder OUT.mcap '
+               '--topics a b = session_recorder --ros-args -p output:=OUT.mcap '
+               '-p topics:=[a,b] (docs/nodes.md).')
+EPILOG = ('Exit status: 0 complete; 1 partial (messages lost, counted from the '
+          'publishers\' sequence numbers, or a write error); 2 bad input.')
 
 #: The stack's recorded topics and their types (the table is :data:`cmm_ros.wire.TOPICS`).
 STACK_TOPIC_TYPES: dict[str, str] = topic_types()
@@ -83,15 +90,6 @@ STACK_TOPIC_TYPES: dict[str, str] = topic_types()
 #: was published before the recorder started is recorded too.
 LATCHED_TOPICS: frozenset[str] = wire.LATCHED_TOPICS
 DEFAULT_TOPICS: tuple[str, ...] = tuple(STACK_TOPIC_TYPES)
-
-
-def message_class(type_name: str) -> Any:
-    """The Python message class of ``pkg/msg/Type``."""
-    pkg, ns, name = normalize_type(type_name).split('/')
-    try:
-        return getattr(importlib.import_module(f'{pkg}.{ns}'), name)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f'message type {type_name} is not installed ({exc})') from None
 
 
 def parse_topics(specs: Iterable[str]) -> dict[str, str | None]:
@@ -450,7 +448,8 @@ def _prepare_output(path: Path, overwrite: bool) -> None:
 def _session_config(path: Path) -> dict[str, Any]:
     """The session configuration embedded from the parameters file ``path``."""
     from ..bag.writer import make_session_config
-    from ..core.model.config import ConfigError, load_config
+    from ..core.model.config import ConfigError
+    from ..core.model.config_file import load_config
     try:
         return make_session_config(load_config(path), config_file=str(path))
     except (ConfigError, ValueError) as exc:
@@ -458,17 +457,9 @@ def _session_config(path: Path) -> dict[str, Any]:
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=NAME,
-        description='Record the stack\'s topics (raw CDR) to a rosbag2-compatible MCAP file. '
-                    'Every option is also a ROS parameter: session_recorder OUT.mcap '
-                    '--topics a b = session_recorder --ros-args -p output:=OUT.mcap '
-                    '-p topics:=[a,b] (docs/nodes.md).',
-        epilog='Exit status: 0 complete; 1 partial (messages lost, counted from the '
-               'publishers\' sequence numbers, or a write error); 2 bad input.')
-    add_spec_options(p, node_specs(), positional='output', flags={'qos.depth': 'depth'},
-                     metavars={'topics': 'TOPIC[:TYPE]', 'config': 'FILE'})
-    return p
+    return spec_parser(NAME, node_specs(), DESCRIPTION, EPILOG, positional='output',
+                       flags={'qos.depth': 'depth'},
+                       metavars={'topics': 'TOPIC[:TYPE]', 'config': 'FILE'})
 
 
 def cli_overrides(argv: Sequence[str]) -> list[Parameter]:
@@ -512,7 +503,7 @@ def main(args: Sequence[str] | None = None) -> int:
     ``args``: the whole command line, program name first (default ``sys.argv``).
     """
     return run_node(SessionRecorder, args, prog=NAME,
-                    description=_build_parser().description or '', hooks=HOOKS)
+                    description=DESCRIPTION, hooks=HOOKS)
 
 
 if __name__ == '__main__':

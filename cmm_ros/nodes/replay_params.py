@@ -18,11 +18,20 @@ from rclpy.parameter import Parameter
 
 from ..bag.reader import DEFAULT_LIMITS, Limits
 from .params import ParameterError, ParamSpec
-from .tool_params import add_spec_options, spec_overrides, spec_values
+from .tool_params import spec_overrides, spec_parser, spec_values
 
 __all__ = ['NAME', 'node_specs', 'cli_overrides']
 
 NAME = 'bag_replay'
+#: What ``bag_replay --help`` says it does, and its exit statuses.
+DESCRIPTION = ('Republish a session bag with its timing and QoS. Command topics '
+               '(target/request, target/accepted) are not replayed unless '
+               '--include-commands. Every option is also a ROS parameter: bag_replay '
+               'BAG --rate 2 = bag_replay --ros-args -p bag:=BAG -p rate:=2.0 '
+               '(docs/nodes.md).')
+EPILOG = ('Exit status: 0 played; 1 playback failed, or a matched reader did not '
+          'acknowledge everything by the end; 2 bad input (a damaged or untrusted bag, '
+          'no subscriber within --wait-timeout, a live publisher on a replayed topic).')
 _MIB = float(2**20)
 
 
@@ -80,18 +89,8 @@ def _explicit_overrides(path: str | Path | None, topics: Sequence[str] | None,
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=NAME,
-        description='Republish a session bag with its timing and QoS. Command topics '
-                    '(target/request, target/accepted) are not replayed unless '
-                    '--include-commands. Every option is also a ROS parameter: bag_replay '
-                    'BAG --rate 2 = bag_replay --ros-args -p bag:=BAG -p rate:=2.0 '
-                    '(docs/nodes.md).',
-        epilog='Exit status: 0 played; 1 playback failed, or a matched reader did not '
-               'acknowledge everything by the end; 2 bad input (a damaged or untrusted bag, '
-               'no subscriber within --wait-timeout, a live publisher on a replayed topic).')
-    add_spec_options(p, node_specs(), positional='bag', flags={'start_offset': 'start'},
-                     metavars={'wait_for_subscribers': 'N'})
+    p = spec_parser(NAME, node_specs(), DESCRIPTION, EPILOG, positional='bag',
+                    flags={'start_offset': 'start'}, metavars={'wait_for_subscribers': 'N'})
     p.add_argument('--reprocess', action='store_true',
                    help='feed a live kinematics_node: replay joint_states only, once it has '
                         'a subscriber (= --topics joint_states --wait-for-subscribers 1); '

@@ -31,11 +31,12 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from .registry import executables
 
-__all__ = ['run_node', 'prepare_process', 'MainHooks', 'one_line', 'EXECUTABLES']
+__all__ = ['run_node', 'node_main', 'NodeMain', 'prepare_process', 'MainHooks', 'one_line',
+           'EXECUTABLES']
 
 #: The console scripts whose start-up this package guards (setup.py entry points).
 EXECUTABLES = frozenset(executables())
@@ -159,6 +160,35 @@ def run_node(factory: Callable[..., Any], args: Sequence[str] | None = None, *,
                     hooks, stop, caught)
     finally:
         _restore_handlers(previous)
+
+
+class NodeMain(Protocol):
+    """A console script's ``main``: ``main(args=None) -> exit status``."""
+
+    def __call__(self, args: Sequence[str] | None = None) -> int: ...
+
+
+def node_main(factory: Callable[..., Any], prog: str, description: str) -> NodeMain:
+    """The console-script ``main`` of a measurement node: :func:`run_node` without hooks.
+
+    Parameters
+    ----------
+    factory : callable
+        The node class (or what builds it), as for :func:`run_node`.
+    prog, description : str
+        The executable's name and its ``--help`` description.
+
+    Returns
+    -------
+    NodeMain
+        ``main(args=None)``: ``args`` the whole command line, program name first
+        (default ``sys.argv``); returns :func:`run_node`'s exit status.
+    """
+    def main(args: Sequence[str] | None = None) -> int:
+        return run_node(factory, args, prog=prog, description=description)
+
+    main.__doc__ = f'Console script ``{prog}``: {description}'
+    return main
 
 
 def _command_line(argv: list[str], prog: str, description: str,

@@ -36,7 +36,7 @@ from rclpy.parameter import Parameter
 from .params import ParameterError, ParamSpec, refuse_unknown
 from .rclpy_adapter import parameter_overrides
 
-__all__ = ['ToolParameters', 'add_spec_options', 'spec_overrides', 'spec_values']
+__all__ = ['ToolParameters', 'add_spec_options', 'spec_parser', 'spec_overrides', 'spec_values']
 
 
 def _type_of(spec: ParamSpec) -> Parameter.Type:
@@ -148,6 +148,23 @@ def add_spec_options(parser: argparse.ArgumentParser, specs: Iterable[ParamSpec]
                 kw['metavar'] = metavars.get(spec.name) or (
                     spec.unit.upper() if spec.unit else spec.name.split('.')[-1].upper())
         parser.add_argument(_option(spec, flags), **kw)
+
+
+def spec_parser(prog: str, specs: Iterable[ParamSpec], description: str, epilog: str, *,
+                positional: str | None = None, flags: Mapping[str, str] | None = None,
+                metavars: Mapping[str, str] | None = None) -> argparse.ArgumentParser:
+    """A tool's command-line parser: its ``--help`` texts and one option a spec.
+
+    Parameters
+    ----------
+    prog, description, epilog : str
+        As for ``argparse.ArgumentParser``.
+    specs, positional, flags, metavars
+        As for :func:`add_spec_options`.
+    """
+    parser = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog)
+    add_spec_options(parser, specs, positional=positional, flags=flags, metavars=metavars)
+    return parser
 
 
 def spec_values(specs: Iterable[ParamSpec], opts: argparse.Namespace) -> dict[str, Any]:

@@ -25,13 +25,11 @@ only the newest sample is decoded, once per ``viz/probe`` tick.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import Point, PointStamped, PoseWithCovarianceStamped
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA
@@ -39,13 +37,17 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.model import viz
 from .messages import CMM_FRAME, covariance_from_pose, ns_to_stamp, stamp_to_ns
-from .params import NodeParameters, ParamSpec, workpiece_parameter
-from .qos import command_qos
+from .node_base import StackNode, subscribe
+from .params import ParamSpec, workpiece_parameter
+from .runner import node_main
 
 __all__ = ['VizNode', 'main', 'node_specs', 'COLOURS', 'machine_qos', 'probe_qos',
            'shape_marker']
 
 NAME = 'viz_node'
+#: What ``viz_node --help`` says it does.
+DESCRIPTION = ('Markers of the tripod CMM and its covariance ellipsoid: '
+               'probe/pose, target/* -> viz/machine, viz/probe.')
 
 #: RGBA of each part (distinct hues, so a screenshot test can find each part).
 COLOURS: dict[str, tuple[float, float, float, float]] = {
@@ -187,18 +189,12 @@ def _marker(ns: str, kind: int, frame_id: str, stamp_ns: int, colour: str,
     return m
 
 
-class VizNode(Node):
-    """Markers of the machine and of the probe uncertainty; see the module docstring.
-
-    Parameters
-    ----------
-    **kwargs
-        Passed to ``rclpy.node.Node``.
-    """
+class VizNode(StackNode):
+    """Markers of the machine and of the probe uncertainty; see the module docstring (and
+    :class:`.StackNode` for the construction)."""
 
     def __init__(self, node_name: str = NAME, **kwargs: Any):
-        super().__init__(node_name, **kwargs)
-        self.params = NodeParameters(self, node_specs(), check=_check)
+        super().__init__(node_name, node_specs(), check=_check, **kwargs)
         v = self.params.values
         self.frame_id = str(v['frame_id'])
         self.workpiece = workpiece_parameter('workpiece', str(v['workpiece']))
@@ -230,12 +226,8 @@ class VizNode(Node):
                                  QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                                             history=HistoryPolicy.KEEP_LAST, depth=10),
                                  raw=True)
-        self.create_subscription(PointStamped, 'target/request', self._on_request,
-                                 command_qos())
-        self.create_subscription(PointStamped, 'target/accepted', self._on_accepted,
-                                 command_qos())
-        self.create_subscription(DiagnosticStatus, 'target/rejected', self._on_rejected,
-                                 command_qos())
+        subscribe(self, {'target/request': self._on_request, 'target/accepted': self._on_accepted,
+                         'target/rejected': self._on_rejected})
         self._timer = self.create_timer(1.0 / float(v['probe_rate_hz']), self._on_timer)
         self.publish_machine(np.asarray(v['envelope_centre'], dtype=float))
         if self.workpiece is not None:
@@ -411,12 +403,8 @@ class VizNode(Node):
         super().destroy_node()
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Console script ``viz_node``."""
-    from . import run_node
-    return run_node(VizNode, args, prog=NAME,
-                    description='Markers of the tripod CMM and its covariance ellipsoid: '
-                                'probe/pose, target/* -> viz/machine, viz/probe.')
+#: Console script ``viz_node``.
+main = node_main(VizNode, NAME, DESCRIPTION)
 
 
 if __name__ == '__main__':

@@ -34,14 +34,13 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rclpy.clock import Clock, ClockType, ROSClock
-from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 
 from ..core.model.config import CmmConfig
@@ -51,15 +50,20 @@ from ..wire import shown
 from . import diagnostics as diag
 from .batch import BlockError
 from .messages import point_from_msg
+from .node_base import StackNode
 from .params import NodeParameters, ParamSpec
 from .probing import probe_settings, unpack_request
 from .qos import command_qos
 from .rclpy_adapter import PolledSubscription
+from .runner import node_main
 from .sequence import SequenceGaps, publisher_gids
 
 __all__ = ['WorkspaceGuardNode', 'main', 'node_specs']
 
 NAME = 'workspace_guard_node'
+#: What ``workspace_guard_node --help`` says it does.
+DESCRIPTION = ('Workspace guard of the tripod CMM: target/request -> '
+               'target/accepted | target/rejected.')
 
 #: Period of the poll of ``target/request``, s (the added latency of a verdict, at most).
 POLL_PERIOD = 0.005
@@ -97,19 +101,13 @@ def _check(values: Mapping[str, Any], config: CmmConfig) -> None:
     _limits(values)
 
 
-class WorkspaceGuardNode(Node):
-    """Target admission; see the module docstring.
-
-    Parameters
-    ----------
-    **kwargs
-        Passed to ``rclpy.node.Node``.
-    """
+class WorkspaceGuardNode(StackNode):
+    """Target admission; see the module docstring (and :class:`.StackNode` for the
+    construction)."""
 
     def __init__(self, node_name: str = NAME, **kwargs: Any):
-        super().__init__(node_name, **kwargs)
-        self.params = NodeParameters(self, node_specs(), check=_check,
-                                     on_change=self._configure)
+        super().__init__(node_name, node_specs(), check=_check, on_change=self._configure,
+                         **kwargs)
         self._configure(self.params)
         self._accepted = self.create_publisher(PointStamped, 'target/accepted', command_qos())
         self._rejected = self.create_publisher(DiagnosticStatus, 'target/rejected',
@@ -301,12 +299,8 @@ class WorkspaceGuardNode(Node):
         return level, message, values
 
 
-def main(args: Sequence[str] | None = None) -> int:
-    """Console script ``workspace_guard_node``."""
-    from . import run_node
-    return run_node(WorkspaceGuardNode, args, prog=NAME,
-                    description='Workspace guard of the tripod CMM: target/request -> '
-                                'target/accepted | target/rejected.')
+#: Console script ``workspace_guard_node``.
+main = node_main(WorkspaceGuardNode, NAME, DESCRIPTION)
 
 
 if __name__ == '__main__':

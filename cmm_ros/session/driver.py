@@ -118,10 +118,10 @@ class SessionDriver(Node):
 
     def __init__(self, plan: Sequence[Target], node_name: str = 'session_driver',
                  **kwargs: Any):
-        from diagnostic_msgs.msg import DiagnosticStatus
-        from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
+        from geometry_msgs.msg import PointStamped
 
-        from ..nodes.qos import command_qos, data_qos
+        from ..nodes.node_base import subscribe
+        from ..nodes.qos import command_qos
         super().__init__(node_name, **kwargs)
         self.plan = list(plan)
         self.states = [TargetState.PENDING] * len(self.plan)
@@ -131,12 +131,8 @@ class SessionDriver(Node):
         self.lag_max = 0.0
         self.last_pose_time = -math.inf
         self.waits = WaitLog()
-        self.create_subscription(PointStamped, 'target/accepted', self._on_accepted,
-                                 command_qos())
-        self.create_subscription(DiagnosticStatus, 'target/rejected', self._on_rejected,
-                                 command_qos())
-        self.create_subscription(PoseWithCovarianceStamped, 'probe/pose', self._on_pose,
-                                 data_qos())
+        subscribe(self, {'target/accepted': self._on_accepted, 'target/rejected': self._on_rejected,
+                         'probe/pose': self._on_pose})
         self._request = self.create_publisher(PointStamped, 'target/request', command_qos())
         self._guard_seen = -math.inf
         self._graph_checked = -math.inf

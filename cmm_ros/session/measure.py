@@ -39,6 +39,7 @@ from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
 from ..core.simulation.probing import OUTCOMES
 from .driver import DRAIN_LIMIT, SESSION_MAX_SAMPLE_AGE
+from .report import load_yaml_record, yaml_record
 from .stack import SessionNodes, Stack, drain, recorder_factory, session_stack
 
 __all__ = ['MEASURE_RESULTS_NAME', 'MEASURE_RESULTS_FORMAT', 'PointOutcome',
@@ -140,11 +141,10 @@ class MeasureDriver(Node):
     """
 
     def __init__(self, tip_radius: float, node_name: str = 'measure_driver', **kwargs: Any):
-        from diagnostic_msgs.msg import DiagnosticStatus
-        from geometry_msgs.msg import PoseWithCovarianceStamped
         from sensor_msgs.msg import PointCloud2
 
-        from ..nodes.qos import command_qos, data_qos
+        from ..nodes.node_base import subscribe
+        from ..nodes.qos import command_qos
         super().__init__(node_name, **kwargs)
         self.tip_radius = float(tip_radius)
         self.requests: dict[int, RequestOutcome] = {}
@@ -153,13 +153,8 @@ class MeasureDriver(Node):
         self.unmatched = {'trigger': 0, 'contact': 0, 'verdict': 0}
         self._last_stamp = 0
         self._pub = self.create_publisher(PointCloud2, 'probe/request', command_qos())
-        self.create_subscription(PointCloud2, 'probe/accepted', self._on_accepted,
-                                 command_qos())
-        self.create_subscription(DiagnosticStatus, 'target/rejected', self._on_rejected,
-                                 command_qos())
-        self.create_subscription(PointCloud2, 'probe/trigger', self._on_trigger, data_qos())
-        self.create_subscription(PoseWithCovarianceStamped, 'probe/contact', self._on_contact,
-                                 data_qos())
+        subscribe(self, {'probe/accepted': self._on_accepted, 'target/rejected': self._on_rejected,
+                         'probe/trigger': self._on_trigger, 'probe/contact': self._on_contact})
 
     @property
     def publisher(self) -> Any:
@@ -311,7 +306,6 @@ def results_record(program: Any, requests: Sequence[RequestOutcome], tip_radius:
     ``outcome``, ``trigger_ns`` and ``centre`` (tip centre, m, or null);
     ``characteristics``: the evaluated ones (``CharacteristicResult.summary()``, SI).
     """
-    import yaml
 
     def vec(v: Any) -> list[float] | None:
         a = np.asarray(v, dtype=float)
@@ -335,19 +329,12 @@ def results_record(program: Any, requests: Sequence[RequestOutcome], tip_radius:
                        'text': text},
            'tip_radius': float(tip_radius), 'features': feats,
            'characteristics': [dict(c) for c in characteristics]}
-    return {'format': MEASURE_RESULTS_FORMAT, 'yaml': yaml.safe_dump(doc, sort_keys=False)}
+    return yaml_record(MEASURE_RESULTS_FORMAT, doc)
 
 
 def parse_results_record(record: Mapping[str, str]) -> dict[str, Any]:
     """The document of a :func:`results_record`; ValueError for one it did not write."""
-    import yaml
-    if record.get('format') != MEASURE_RESULTS_FORMAT:
-        raise ValueError(f'{MEASURE_RESULTS_NAME}: format {record.get("format")!r}, '
-                         f'expected {MEASURE_RESULTS_FORMAT!r}')
-    try:
-        doc = yaml.safe_load(record.get('yaml', ''))
-    except yaml.YAMLError as exc:
-        raise ValueError(f'{MEASURE_RESULTS_NAME}: not YAML: {exc}') from exc
+    doc = load_yaml_record(record, MEASURE_RESULTS_NAME, MEASURE_RESULTS_FORMAT)
     if not isinstance(doc, dict) or not isinstance(doc.get('features'), list):
         raise ValueError(f'{MEASURE_RESULTS_NAME}: expected a mapping with features')
     return doc

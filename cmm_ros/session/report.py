@@ -17,7 +17,8 @@ from ..core.model.geometry import Geometry
 from .plan import Target
 
 __all__ = ['TargetResult', 'SessionResult', 'summary_text', 'plot_session',
-           'RESULTS_METADATA_NAME', 'results_record', 'parse_results_record']
+           'RESULTS_METADATA_NAME', 'results_record', 'parse_results_record', 'yaml_record',
+           'load_yaml_record']
 
 #: The MCAP metadata record of a recorded session's per-target outcomes.
 RESULTS_METADATA_NAME = 'cmm_ros.session_results'
@@ -143,6 +144,29 @@ class SessionResult:
     verdict_counts: dict[str, int] = field(default_factory=dict)
 
 
+def yaml_record(fmt: str, doc: Any) -> dict[str, str]:
+    """A metadata record (MCAP metadata is str -> str): its ``format`` and ``doc`` as YAML."""
+    import yaml
+    return {'format': fmt, 'yaml': yaml.safe_dump(doc, sort_keys=False)}
+
+
+def load_yaml_record(record: Mapping[str, str], name: str, fmt: str) -> Any:
+    """The document of a :func:`yaml_record` of format ``fmt``.
+
+    Raises
+    ------
+    ValueError
+        Another format, or not YAML; the message starts with the record's ``name``.
+    """
+    import yaml
+    if record.get('format') != fmt:
+        raise ValueError(f'{name}: format {record.get("format")!r}, expected {fmt!r}')
+    try:
+        return yaml.safe_load(record.get('yaml', ''))
+    except yaml.YAMLError as exc:
+        raise ValueError(f'{name}: not YAML: {exc}') from exc
+
+
 def results_record(results: Sequence[TargetResult]) -> dict[str, str]:
     """The :data:`RESULTS_METADATA_NAME` record of a session (MCAP metadata is str -> str).
 
@@ -153,7 +177,6 @@ def results_record(results: Sequence[TargetResult]) -> dict[str, str]:
     request's stamp, or null). A bag's consumer (``cmm calibrate``) thus knows which
     accepted targets were measured, and where, instead of guessing it from the readings.
     """
-    import yaml
     rows = [{'name': r.target.name, 'point': [float(v) for v in r.target.point],
              'status': r.status, 'samples': int(len(r.points)),
              'window_ns': None if r.window_ns is None else [int(r.window_ns[0]),
@@ -161,7 +184,7 @@ def results_record(results: Sequence[TargetResult]) -> dict[str, str]:
              'verdict': r.verdict,
              'stamp_ns': None if r.stamp_ns is None else int(r.stamp_ns)}
             for r in results]
-    return {'format': RESULTS_FORMAT, 'yaml': yaml.safe_dump(rows, sort_keys=False)}
+    return yaml_record(RESULTS_FORMAT, rows)
 
 
 def parse_results_record(record: Mapping[str, str]) -> list[dict[str, Any]]:
@@ -170,14 +193,7 @@ def parse_results_record(record: Mapping[str, str]) -> list[dict[str, Any]]:
     ``verdict`` and ``stamp_ns`` are None in the rows of records written before they were
     added (same format: the keys are optional).
     """
-    import yaml
-    if record.get('format') != RESULTS_FORMAT:
-        raise ValueError(f'{RESULTS_METADATA_NAME}: format {record.get("format")!r}, '
-                         f'expected {RESULTS_FORMAT!r}')
-    try:
-        rows = yaml.safe_load(record.get('yaml', ''))
-    except yaml.YAMLError as exc:
-        raise ValueError(f'{RESULTS_METADATA_NAME}: not YAML: {exc}') from exc
+    rows = load_yaml_record(record, RESULTS_METADATA_NAME, RESULTS_FORMAT)
     if not isinstance(rows, list):
         raise ValueError(f'{RESULTS_METADATA_NAME}: expected a list of targets')
     out = []
