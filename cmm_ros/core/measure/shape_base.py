@@ -37,11 +37,20 @@ class FeatureBase:
         """Local coordinates (N, 3) m of points in the feature's own frame."""
         raise NotImplementedError
 
-    def _lobing(self, q: FloatArray) -> FloatArray:
+    def _lobing(self, q: FloatArray, a: float, k: int) -> FloatArray:
+        """Lobing (N,) m of amplitude ``a`` (not 0) and count ``k`` at local ``q`` (N, 3)."""
+        raise NotImplementedError
+
+    @property
+    def _lobing_radius(self) -> float:
+        """The radius (m) over which the lobing turns, for :meth:`_lobing_slope`."""
         raise NotImplementedError
 
     def _lobing_slope(self) -> float:
-        raise NotImplementedError
+        """Bound on the lobing's slope, ``2 |a| max(k, 1) / radius`` (a plane face has its
+        own)."""
+        return (2.0 * abs(self.form.lobing_amplitude) * max(self.form.lobing_count, 1)
+                / self._lobing_radius)
 
     def placed(self, rotation: FloatArray, translation: FloatArray) -> Any:
         """The same feature moved rigidly: ``p -> rotation @ p + translation``."""
@@ -56,6 +65,13 @@ class FeatureBase:
         raise NotImplementedError
 
     # -- common
+    def _lobing_at(self, q: FloatArray) -> FloatArray:
+        """The lobing (N,) m at local coordinates ``q`` (N, 3): 0 without one."""
+        a, k = self.form.lobing_amplitude, self.form.lobing_count
+        if a == 0.0:
+            return np.zeros(q.shape[0])
+        return self._lobing(q, a, k)
+
     def _check_form(self) -> None:
         slope = self._lobing_slope() + self.form.roughness_slope()
         if slope > MAX_FORM_SLOPE:
@@ -70,7 +86,7 @@ class FeatureBase:
             return np.zeros(p.shape[0])
         d, g = self._sdf(p)
         q = self._local(p - d[:, None] * g)
-        return np.asarray(self._lobing(q) + self.form.roughness(q))
+        return np.asarray(self._lobing_at(q) + self.form.roughness(q))
 
     def nominal_distance(self, points: Any) -> FloatArray:
         """Signed distance (N,) m of ``points`` (N, 3) from the nominal surface (no form)."""
@@ -84,7 +100,7 @@ class FeatureBase:
         if self.form.is_zero:
             return d
         q = self._local(p - d[:, None] * g)
-        return np.asarray(d - self._lobing(q) - self.form.roughness(q))
+        return np.asarray(d - self._lobing_at(q) - self.form.roughness(q))
 
     def surface_normal(self, points: Any) -> FloatArray:
         """Unit gradient (N, 3) of :meth:`distance` at ``points`` (the true outward normal at

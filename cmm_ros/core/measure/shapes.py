@@ -40,7 +40,8 @@ def _ring_normals(n: int) -> FloatArray:
 
 @dataclass(frozen=True, eq=False)
 class SphereFeature(FeatureBase):
-    """A solid sphere (a reference sphere, a ball).
+    """A solid sphere (a reference sphere, a ball); its probe points lie on the cap
+    about -z.
 
     Parameters
     ----------
@@ -78,16 +79,14 @@ class SphereFeature(FeatureBase):
     def _local(self, p: FloatArray) -> FloatArray:
         return np.asarray((p - self.centre) @ np.asarray(self.frame).T)
 
-    def _lobing(self, q: FloatArray) -> FloatArray:
-        a, k = self.form.lobing_amplitude, self.form.lobing_count
-        if a == 0.0:
-            return np.zeros(q.shape[0])
+    def _lobing(self, q: FloatArray, a: float, k: int) -> FloatArray:
         r = np.linalg.norm(q, axis=1)
         z = (q[:, 0] + 1j * q[:, 1]) / np.where(r > 0.0, r, 1.0)
         return np.asarray(a * (z ** k * self.form.rotor).real)
 
-    def _lobing_slope(self) -> float:
-        return 2.0 * abs(self.form.lobing_amplitude) * max(self.form.lobing_count, 1) / self.radius
+    @property
+    def _lobing_radius(self) -> float:
+        return self.radius
 
     @property
     def bounds(self) -> tuple[FloatArray, FloatArray]:
@@ -151,9 +150,35 @@ def _box_candidates(q: FloatArray, dq: FloatArray, half: FloatArray, rad: float)
     return np.concatenate(out, axis=1) if out else np.full((n, 1), np.nan)
 
 
+class _BoxSolid(FeatureBase):
+    """The exact distance, contact candidates and bounds of a solid rectangular box: a
+    :class:`BoxFeature`, or the slab under a :class:`PlaneFeature`'s face."""
+
+    def _box(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The box: rows of unit side directions (3, 3), its centre (3,) m and half sides
+        (3,) m."""
+        raise NotImplementedError
+
+    def _sdf(self, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        ax, centre, half = self._box()
+        d, g = _box_sdf((p - centre) @ ax.T, half)
+        return d, np.asarray(g @ ax)
+
+    def _candidates(self, o: FloatArray, d: FloatArray, rad: float) -> FloatArray:
+        ax, centre, half = self._box()
+        return _box_candidates((o - centre) @ ax.T, d @ ax.T, half, rad)
+
+    @property
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        ax, centre, half = self._box()
+        ext = np.abs(ax).T @ half + self.form.bound
+        return centre - ext, centre + ext
+
+
 @dataclass(frozen=True, eq=False)
-class BoxFeature(FeatureBase):
-    """A solid rectangular box (a gauge block).
+class BoxFeature(_BoxSolid):
+    """A solid rectangular box (a gauge block); its probe points lie on each face
+    towards the platform, on a grid.
 
     Parameters
     ----------
@@ -186,33 +211,20 @@ class BoxFeature(FeatureBase):
     def half(self) -> FloatArray:
         return np.asarray(self.size) / 2.0
 
-    def _sdf(self, p: FloatArray) -> tuple[FloatArray, FloatArray]:
-        ax = np.asarray(self.axes)
-        d, g = _box_sdf((p - self.centre) @ ax.T, self.half)
-        return d, np.asarray(g @ ax)
-
-    def _candidates(self, o: FloatArray, d: FloatArray, rad: float) -> FloatArray:
-        ax = np.asarray(self.axes)
-        return _box_candidates((o - self.centre) @ ax.T, d @ ax.T, self.half, rad)
+    def _box(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        return np.asarray(self.axes), self.centre, self.half
 
     def _local(self, p: FloatArray) -> FloatArray:
         return np.asarray((p - self.centre) @ np.asarray(self.axes).T)
 
-    def _lobing(self, q: FloatArray) -> FloatArray:
-        a, k = self.form.lobing_amplitude, self.form.lobing_count
-        if a == 0.0:
-            return np.zeros(q.shape[0])
-        rho = float(np.hypot(self.half[0], self.half[1]))
+    def _lobing(self, q: FloatArray, a: float, k: int) -> FloatArray:
+        rho = self._lobing_radius
         return np.asarray(a * ((((q[:, 0] + 1j * q[:, 1]) / rho) ** k) * self.form.rotor).real)
 
-    def _lobing_slope(self) -> float:
-        rho = float(np.hypot(self.half[0], self.half[1]))
-        return 2.0 * abs(self.form.lobing_amplitude) * max(self.form.lobing_count, 1) / rho
-
     @property
-    def bounds(self) -> tuple[FloatArray, FloatArray]:
-        ext = np.abs(np.asarray(self.axes)).T @ self.half + self.form.bound
-        return self.centre - ext, self.centre + ext
+    def _lobing_radius(self) -> float:
+        """The half diagonal of the local x-y face."""
+        return float(np.hypot(self.half[0], self.half[1]))
 
     def placed(self, rotation: Any, translation: Any) -> BoxFeature:
         r, t = check_rotation(rotation, translation)
@@ -279,8 +291,9 @@ def _grid(m: int, a: float, b: float) -> FloatArray:
 
 
 @dataclass(frozen=True, eq=False)
-class PlaneFeature(FeatureBase):
-    """A plane face: the top of a slab under the a x b rectangle about ``point``.
+class PlaneFeature(_BoxSolid):
+    """A plane face: the top of a slab under the a x b rectangle about ``point``, probed
+    on a grid over its middle.
 
     Parameters
     ----------
@@ -338,41 +351,21 @@ class PlaneFeature(FeatureBase):
     def _axes(self) -> FloatArray:
         return np.stack([np.asarray(self.u_axis), self.v_axis, self.normal])
 
-    @property
-    def _centre(self) -> FloatArray:
-        return np.asarray(self.point - 0.5 * self.depth * self.normal)
-
-    @property
-    def _half(self) -> FloatArray:
-        return np.array([self.size[0] / 2, self.size[1] / 2, self.depth / 2])
-
-    def _sdf(self, p: FloatArray) -> tuple[FloatArray, FloatArray]:
-        ax = self._axes
-        d, g = _box_sdf((p - self._centre) @ ax.T, self._half)
-        return d, np.asarray(g @ ax)
-
-    def _candidates(self, o: FloatArray, d: FloatArray, rad: float) -> FloatArray:
-        ax = self._axes
-        return _box_candidates((o - self._centre) @ ax.T, d @ ax.T, self._half, rad)
+    def _box(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The slab: the face's axes, the centre ``depth / 2`` under ``point``."""
+        return (self._axes, np.asarray(self.point - 0.5 * self.depth * self.normal),
+                np.array([self.size[0] / 2, self.size[1] / 2, self.depth / 2]))
 
     def _local(self, p: FloatArray) -> FloatArray:
         return np.asarray((p - self.point) @ self._axes.T)
 
-    def _lobing(self, q: FloatArray) -> FloatArray:
-        a, k = self.form.lobing_amplitude, self.form.lobing_count
-        if a == 0.0:
-            return np.zeros(q.shape[0])
+    def _lobing(self, q: FloatArray, a: float, k: int) -> FloatArray:
         return np.asarray(a * np.cos(k * 2.0 * math.pi * q[:, 0] / self.size[0]
                                      - self.form.lobing_phase))
 
     def _lobing_slope(self) -> float:
         return (abs(self.form.lobing_amplitude) * 2.0 * math.pi * self.form.lobing_count
                 / self.size[0])
-
-    @property
-    def bounds(self) -> tuple[FloatArray, FloatArray]:
-        ext = np.abs(self._axes).T @ self._half + self.form.bound
-        return self._centre - ext, self._centre + ext
 
     def placed(self, rotation: Any, translation: Any) -> PlaneFeature:
         r, t = check_rotation(rotation, translation)
@@ -414,7 +407,8 @@ def _rect2_sdf(rho: FloatArray, s: FloatArray, r0: float, r1: float,
 
 @dataclass(frozen=True, eq=False)
 class CylinderFeature(FeatureBase):
-    """A cylinder: a hole (``inner``: bore, ring gauge) or a boss / pin.
+    """A cylinder: a hole (``inner``: bore, ring gauge) or a boss / pin, probed on its
+    wall.
 
     Parameters
     ----------
@@ -502,17 +496,15 @@ class CylinderFeature(FeatureBase):
         ax = np.stack([u, np.cross(self.axis, u), self.axis])
         return np.asarray((p - self.point) @ ax.T)
 
-    def _lobing(self, q: FloatArray) -> FloatArray:
-        a, k = self.form.lobing_amplitude, self.form.lobing_count
-        if a == 0.0:
-            return np.zeros(q.shape[0])
+    def _lobing(self, q: FloatArray, a: float, k: int) -> FloatArray:
         rho = np.hypot(q[:, 0], q[:, 1])
         phi = np.arctan2(q[:, 1], q[:, 0])
         return np.asarray(a * np.cos(k * phi - self.form.lobing_phase)
                           * (np.minimum(rho, self.radius) / self.radius) ** k)
 
-    def _lobing_slope(self) -> float:
-        return 2.0 * abs(self.form.lobing_amplitude) * max(self.form.lobing_count, 1) / self.radius
+    @property
+    def _lobing_radius(self) -> float:
+        return self.radius
 
     @property
     def bounds(self) -> tuple[FloatArray, FloatArray]:
