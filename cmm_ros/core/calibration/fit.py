@@ -69,6 +69,9 @@ from scipy.optimize import least_squares
 from ..arrays import FloatArray
 from ..model.geometry import Geometry
 from ..model.kinematics import forward_masked, inverse
+from . import machine as _machine
+from . import posterior as _posterior
+from . import probing_data as _probing_data
 from .artifact import (
     Artifact,
     ArtifactError,
@@ -77,6 +80,7 @@ from .artifact import (
     rotation_matrix,
     rotation_vector,
 )
+from .machine import *  # noqa: F403 - re-exported (machine.__all__)
 from .machine import (
     MACHINE_PARAMETER_NAMES,
     MAPPING,
@@ -84,58 +88,26 @@ from .machine import (
     _machine_to_canonical,
     _Problem,
     datum_basis,
-    gauge_basis,
     geometry_from_machine,
     machine_vector,
-    predict_readings,
 )
-from .posterior import _Linearisation, residual_moments, singular_value_report
-from .probing_data import (
-    PLACEMENT_ANGLE,
-    PLACEMENT_SHIFT,
-    STREAM_ACCEPTANCE,
-    STREAM_PROBING,
-    STREAM_SETUP,
-    STREAM_VALIDATION,
-    ProbingData,
-    dwell_means,
-    simulate_probing,
-    virtual_machine,
-    virtual_setup,
-    window_means,
-)
+from .posterior import *  # noqa: F403 - re-exported (posterior.__all__)
+from .posterior import _Linearisation
+from .probing_data import *  # noqa: F403 - re-exported (probing_data.__all__)
+from .probing_data import ProbingData
 
 __all__ = [
-    'CalibrationError',
-    'MACHINE_PARAMETER_NAMES',
-    'ProbingData',
     'CalibrationResult',
-    'machine_vector',
-    'gauge_basis',
-    'datum_basis',
-    'geometry_from_machine',
-    'predict_readings',
-    'simulate_probing',
-    'dwell_means',
-    'window_means',
     'identify',
-    'residual_moments',
     'prior_machine_covariance',
-    'singular_value_report',
     'initial_poses',
-    'virtual_machine',
-    'virtual_setup',
     'DATUM',
     'PRIOR_TEXT',
-    # constants of the submodules, re-exported
-    'MAPPING',
-    'STREAM_SETUP',
-    'STREAM_PROBING',
-    'STREAM_ACCEPTANCE',
-    'STREAM_VALIDATION',
-    'PLACEMENT_SHIFT',
-    'PLACEMENT_ANGLE',
 ]
+# the public names of the submodules, re-exported
+__all__ += _machine.__all__
+__all__ += _posterior.__all__
+__all__ += _probing_data.__all__
 
 DATUM = ('inner constraints relative to the nominal geometry: sum(da_i) = 0, '
          'sum(db_i) = 0, sum(a0_i db_i - b0_i da_i) = 0 (centroid and mean orientation '
