@@ -131,6 +131,16 @@ def simulate_probing(artifact: Artifact, true_geometry: Geometry, poses: Sequenc
                        {'points': pts, 'geometry': true_geometry})
 
 
+def _stamped_readings(stamps: Any, legs: Any, dtype: type) -> tuple[NDArray[Any], FloatArray]:
+    """The stamps (S,) as ``dtype`` and the readings (S, 3) as floats, m, of a reading
+    stream; CalibrationError when the readings are not one row of three per stamp."""
+    t: NDArray[Any] = np.asarray(stamps, dtype=dtype).reshape(-1)
+    x = np.asarray(legs, dtype=float)
+    if x.shape != (t.size, 3):
+        raise CalibrationError(f'legs must have shape ({t.size}, 3), got {x.shape}')
+    return t, x
+
+
 def dwell_means(stamps: Any, legs: Any, target_stamps: Any, *, settle_tolerance: float = 1e-7,
                 min_samples: int = 10) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """Dwell-averaged readings from a recorded reading stream (the bag adapter's core).
@@ -153,17 +163,13 @@ def dwell_means(stamps: Any, legs: Any, target_stamps: Any, *, settle_tolerance:
 
     Returns
     -------
-    means : (K, 3) float array, m
-    sigma : (K, 3) float array, m
-        Standard uncertainty of each mean.
+    means, sigma : (K, 3) float arrays, m
+        The mean readings and their standard uncertainties.
     ok : (K,) bool array
         False where fewer than ``min_samples`` settled samples were found (rows NaN).
     """
-    t = np.asarray(stamps, dtype=float).reshape(-1)
-    x = np.asarray(legs, dtype=float)
+    t, x = _stamped_readings(stamps, legs, float)
     tk = np.asarray(target_stamps, dtype=float).reshape(-1)
-    if x.shape != (t.size, 3):
-        raise CalibrationError(f'legs must have shape ({t.size}, 3), got {x.shape}')
     if np.any(np.diff(t) < 0):
         raise CalibrationError('reading stamps must be sorted')
     means = np.full((tk.size, 3), np.nan)
@@ -212,17 +218,13 @@ def window_means(stamps_ns: Any, legs: Any, windows_ns: Any, *, min_samples: int
 
     Returns
     -------
-    means : (K, 3) float array, m
-    sigma : (K, 3) float array, m
-        Standard uncertainty of each mean.
+    means, sigma : (K, 3) float arrays, m
+        The mean readings and their standard uncertainties.
     counts : (K,) int array
         Finite readings found in each window.
     """
-    t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
-    x = np.asarray(legs, dtype=float)
+    t, x = _stamped_readings(stamps_ns, legs, np.int64)
     w = np.asarray(windows_ns, dtype=np.int64).reshape(-1, 2)
-    if x.shape != (t.size, 3):
-        raise CalibrationError(f'legs must have shape ({t.size}, 3), got {x.shape}')
     order = np.argsort(t, kind='stable')
     t, x = t[order], x[order]
     lo = np.searchsorted(t, w[:, 0], side='left')
