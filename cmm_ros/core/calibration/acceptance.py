@@ -77,7 +77,8 @@ def measure_points(points: FloatArray, model: Geometry, true_geometry: Geometry,
 
 
 class _ErrorMagnitudes:
-    """``norms`` and ``max_error`` of the (..., 3) error vectors of a test result."""
+    """``norms``, ``max_error`` and ``rms_error`` of the (..., 3) error vectors of a test
+    result."""
 
     def _error_vectors(self) -> FloatArray:
         raise NotImplementedError
@@ -91,6 +92,11 @@ class _ErrorMagnitudes:
     def max_error(self) -> float:
         """Largest 3-D error magnitude, m."""
         return float(self.norms.max())
+
+    @property
+    def rms_error(self) -> float:
+        """RMS of the 3-D error magnitudes, m."""
+        return float(np.sqrt(np.mean(self.norms ** 2)))
 
 
 @dataclass(frozen=True)
@@ -108,10 +114,6 @@ class ArtifactCheck(_ErrorMagnitudes):
 
     def _error_vectors(self) -> FloatArray:
         return self.deviations
-
-    @property
-    def rms_error(self) -> float:
-        return float(np.sqrt(np.mean(self.norms ** 2)))
 
 
 def measure_artifact(artifact: Artifact, pose: Pose, model: Geometry, true_geometry: Geometry,
