@@ -68,10 +68,9 @@ class MisfitTest:
 
     Attributes
     ----------
-    chi2 : float
-        Sum of the squared weighted residuals.
-    expected : float
-        Its expectation under the stated uncertainties, ``tr S``.
+    chi2, expected : float
+        Sum of the squared weighted residuals, and its expectation under the stated
+        uncertainties, ``tr S``.
     dof : float
         Satterthwaite degrees of freedom ``(tr S)^2 / tr(S^2)``.
     birge_ratio : float

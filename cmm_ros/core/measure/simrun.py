@@ -28,6 +28,8 @@ __all__ = ['STREAM_MEASURE', 'CLEARANCE', 'SimulatedRun', 'simulate_run', 'true_
 #: ``default_rng([seed, STREAM_MEASURE])``; the interferometer node uses [seed, 1], the
 #: calibration 101-104).
 STREAM_MEASURE = 201
+#: Clearance of the moves between points above the highest approach point, m.
+CLEARANCE = 5e-3
 
 
 @dataclass(frozen=True)
@@ -58,10 +60,6 @@ class SimulatedRun:
     clearance_z: float
     legs: dict[str, FloatArray] = field(default_factory=dict)
     outcomes: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-#: Clearance of the moves between points above the highest approach point, m.
-CLEARANCE = 5e-3
 
 
 def simulate_run(program: Program, workpiece: Any, true_geometry: Geometry, model: Geometry,
