@@ -79,6 +79,21 @@ def _check(name: str, value: Any, lo: float, hi: float, *, open_lo: bool = False
     return v
 
 
+#: Accepted range of the numeric fields of :class:`TouchProbe`, SI units: name ->
+#: (lo, hi, lo excluded), checked in this order.
+_RANGES: dict[str, tuple[float, float, bool]] = {
+    'tip_radius': (0.0, 5e-3, True),
+    'speed': (0.0, 0.1, True),
+    'approach_distance': (0.0, 0.05, True),
+    'search_distance': (0.0, 0.05, True),
+    'retract_distance': (0.0, 0.05, True),
+    'pretravel_amplitude': (0.0, 1e-4, False),
+    'pretravel_mean': (0.0, 1e-4, False),
+    'repeatability_sigma': (0.0, 1e-4, False),
+    'pretravel_phase': (-2 * math.pi, 2 * math.pi, False),
+}
+
+
 @dataclass(frozen=True)
 class TouchProbe:
     """A touch-trigger probe with a ball tip, SI units.
@@ -119,14 +134,8 @@ class TouchProbe:
     repeatability_sigma: float = 20e-9
 
     def __post_init__(self) -> None:
-        _check('tip_radius', self.tip_radius, 0.0, 5e-3, open_lo=True)
-        _check('speed', self.speed, 0.0, 0.1, open_lo=True)
-        for name in ('approach_distance', 'search_distance', 'retract_distance'):
-            _check(name, getattr(self, name), 0.0, 0.05, open_lo=True)
-        _check('pretravel_amplitude', self.pretravel_amplitude, 0.0, 1e-4)
-        _check('pretravel_mean', self.pretravel_mean, 0.0, 1e-4)
-        _check('repeatability_sigma', self.repeatability_sigma, 0.0, 1e-4)
-        _check('pretravel_phase', self.pretravel_phase, -2 * math.pi, 2 * math.pi)
+        for name, (lo, hi, open_lo) in _RANGES.items():
+            _check(name, getattr(self, name), lo, hi, open_lo=open_lo)
         lobes = self.pretravel_lobes
         if isinstance(lobes, bool) or not isinstance(lobes, (int, np.integer)) or not (
                 0 <= int(lobes) <= 12):
