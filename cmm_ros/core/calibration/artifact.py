@@ -173,6 +173,7 @@ class Artifact:
     Parameters
     ----------
     name : str
+        What the errors and reports call it (a file's ``name``, else its stem).
     centres : (N, 3) float array, m
         Calibrated coordinates of the sphere centres in the artifact frame.
     uncertainty : float, m
@@ -180,6 +181,7 @@ class Artifact:
     kind : str
         ``'ball_plate'`` (planar) or ``'space_frame'`` (3-D), informational.
     description : str
+        Free text (the certificate, say); not compared.
     """
 
     name: str

@@ -105,7 +105,9 @@ def iso_lines(centre: Any = (0.0, 0.0, 0.400), side: float = 0.100) -> FloatArra
     Parameters
     ----------
     centre : (3,) array_like, m
+        Centre of the cube envelope.
     side : float, m
+        Its edge length (> 0).
 
     Returns
     -------
