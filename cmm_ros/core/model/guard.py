@@ -83,6 +83,7 @@ class GuardDecision:
     Attributes
     ----------
     accepted : bool
+        True when every check passed: the target may be sent to the machine.
     reason : str or None
         One of :data:`REASONS` when rejected.
     values : dict of str to float

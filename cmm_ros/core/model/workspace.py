@@ -314,11 +314,17 @@ class CubeFit:
 
     Attributes
     ----------
-    side : m
+    side : float, m
+        Edge length of the cube.
     fits : bool
-    z_centre_range : (lo, hi) m, feasible centre heights (None when it does not fit)
-    z_centre : m, chosen placement (middle of the feasible range), or None
-    margin : m, (min z_hi - max z_lo) - side over the square; negative = shortfall
+        Whether some centre height places the whole cube in the workspace.
+    z_centre_range : (lo, hi) tuple of float, m, or None
+        The feasible centre heights (None when it does not fit).
+    z_centre : float, m, or None
+        The chosen placement, the middle of the feasible range (None when it does not fit).
+    margin : float, m
+        ``(min z_hi - max z_lo) - side`` over the square; negative: the shortfall
+        (-inf when the square leaves the frame triangle).
     """
 
     side: float
