@@ -29,9 +29,10 @@ from ..uncertainty.task import draw_parameter_deviations
 __all__ = ['BEFORE', 'AFTER', 'K', 'MachinePopulation', 'population_of', 'draw_machines',
            'effective_tip_radius']
 
-BEFORE, AFTER = 'before calibration', 'after calibration'
 #: Coverage factor of the stated expanded uncertainty.
 K = 2.0
+#: The labels of the two populations (:attr:`MachinePopulation.label`).
+BEFORE, AFTER = 'before calibration', 'after calibration'
 
 
 @dataclass(frozen=True)
