@@ -59,9 +59,10 @@ from rclpy.node import Node
 from ..bag.writer import BagWriteError
 from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
+from .options import StackOptions
 from .plan import Target, time_bound
 from .report import RESULTS_METADATA_NAME, SessionResult, TargetResult, results_record
-from .stack import ExtraNodesFactory, Stack, drain, recorder_factory, session_stack
+from .stack import ExtraNodesFactory, SessionNodes, Stack, drain, recorder_factory, session_stack
 from .states import (
     MAX_TRANSIENT,
     MAX_WINDOWS,
@@ -463,6 +464,34 @@ def _record_results(nodes: Any, results: Sequence[Any], log: Callable[[str], Non
                 log(f'the session results are not in the recording: {exc}')
 
 
+def _wind_down(stack: Stack, nodes: SessionNodes, driver: SessionDriver,
+               results: list[TargetResult], log: Callable[[str], None]) -> dict[str, Any]:
+    """After the plan: the driver stopped, the samples in flight drained, the results
+    recorded; the rest of the :class:`SessionResult` (its fields by name).
+
+    The samples in flight reach kinematics and the recorder (bounded by
+    :data:`DRAIN_LIMIT`), so that every recorded joint_states has its probe outputs;
+    verdicts still in flight land on their own targets.
+    """
+    nodes.interferometer.stop()
+    short = drain(stack, nodes, DRAIN_LIMIT,
+                  verdicts=sum(r.status != 'no_verdict' for r in results))
+    if short:
+        log(f'after {DRAIN_LIMIT:g} s still in flight (not recorded): {short}')
+    late = driver.late_verdicts(results)
+    _record_results(nodes, results, log)
+    book = driver.book
+    return {'true_geometry': nodes.interferometer.true_geometry,
+            'samples': nodes.interferometer.diagnostics.count,
+            'refused_samples': dict(nodes.kinematics.diagnostics.rejected),
+            'history': [(i, state.value) for i, state in driver.history],
+            'waits': driver.waits.line(driver.lag_max, driver.verdict_latency_max(),
+                                       sum(r.status == 'no_verdict' for r in results)),
+            'verdict_counts': {'requests': driver.waits.requests, 'unknown': book.unknown,
+                               'duplicates': book.duplicates, 'late': book.late,
+                               'late_filed': late}}
+
+
 def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                 rate_hz: float = 200.0, max_speed: float = 0.05,
                 sigma_max: float = 1e-6, noise_sigma: float = 1e-9,
@@ -481,17 +510,10 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
     plan : sequence of Target
     config : CmmConfig
         Nominal geometry and tolerances shared by every node.
-    seed : int
-        Simulator seed (noise; also the true geometry unless ``true_geometry`` is given).
-    rate_hz : float, Hz
-        Interferometer rate. ``cmm session`` uses 1 kHz (the standalone default), which
-        the EventsExecutor keeps with zero loss (docs/performance.md); this function
-        keeps 200 Hz as its default for the SingleThreadedExecutor.
-    max_speed : float, m/s
+    seed, rate_hz, max_speed, noise_sigma, executor, true_geometry, viz
+        The simulated stack: :class:`~cmm_ros.session.options.StackOptions` documents each.
     sigma_max : float, m
         Guard limit on the principal sigma.
-    noise_sigma : float, m
-        Interferometer noise.
     arrive_tol : float, m
         Measured-to-target distance that counts as arrived.
     settle : float, s
@@ -516,23 +538,10 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
         More nodes for the same process (called after the stack is up).
     log : callable
         Progress messages.
-    executor : {'events', 'single'}
-        Executor of the stack's nodes: rclpy's ``EventsExecutor`` (default; 5-10x
-        cheaper per callback, docs/performance.md) or the ``SingleThreadedExecutor``.
-        With ``'events'`` the extra nodes (the recorder) and the guard run on a
-        ``SingleThreadedExecutor`` in a second thread of this process: Jazzy's
-        EventsExecutor raises ``SystemError`` on subscription callbacks that take the
-        message info, which the recorder needs for its receive timestamps, and the guard
-        then dates requests without queueing behind the 1 kHz stream.
-    true_geometry : Geometry, optional
-        The virtual machine, given explicitly (``simulator.true_geometry: explicit``):
-        the same machine can be measured with another configuration (e.g. calibrated
-        parameters), which a draw from the configured nominal would not give.
-    viz : bool
-        Also run ``viz_node`` (``viz/machine``, ``viz/probe`` markers, recorded).
     """
     _check_session_arguments(plan, executor, max_speed=max_speed, rate_hz=rate_hz,
                              stall_timeout=stall_timeout)
+    options = StackOptions(seed, rate_hz, max_speed, noise_sigma, executor, true_geometry, viz)
     if time_limit is None:
         time_limit = time_bound(plan, max_speed, settle)
     if record is not None and extra_nodes_factory is None:
@@ -542,11 +551,9 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
                 'cannot be imported); running without recording')
             record = None
     start = time.monotonic()
-    with session_stack(config, plan, seed=seed, rate_hz=rate_hz, max_speed=max_speed,
-                       sigma_max=sigma_max, noise_sigma=noise_sigma, executor=executor,
-                       true_geometry=true_geometry, viz=viz,
-                       extra_nodes_factory=extra_nodes_factory,
-                       max_sample_age=SESSION_MAX_SAMPLE_AGE) as (stack, nodes):
+    with session_stack(config, plan, sigma_max=sigma_max, extra_nodes_factory=extra_nodes_factory,
+                       max_sample_age=SESSION_MAX_SAMPLE_AGE,
+                       **options.arguments()) as (stack, nodes):
         driver = stack.add(SessionDriver(plan, context=stack.context))
         request_age = float(nodes.guard.params.values['guard.max_request_age']) or 2.0
         results, timed_out = _run_plan(
@@ -554,27 +561,8 @@ def run_session(plan: Sequence[Target], config: CmmConfig, *, seed: int = 0,
             rate_hz=rate_hz, max_speed=max_speed, request_age=request_age,
             verdict_timeout=verdict_timeout, move_timeout=move_timeout,
             stall_timeout=stall_timeout)
-        # stop the driver, then let the samples in flight reach kinematics and the
-        # recorder (bounded), so that every recorded joint_states has its probe outputs;
-        # verdicts still in flight land on their own targets
-        nodes.interferometer.stop()
-        short = drain(stack, nodes, DRAIN_LIMIT,
-                      verdicts=sum(r.status != 'no_verdict' for r in results))
-        if short:
-            log(f'after {DRAIN_LIMIT:g} s still in flight (not recorded): {short}')
-        late = driver.late_verdicts(results)
-        _record_results(nodes, results, log)
-        refused = dict(nodes.kinematics.diagnostics.rejected)
-        samples = nodes.interferometer.diagnostics.count
-        true = nodes.interferometer.true_geometry
-        history = [(i, state.value) for i, state in driver.history]
-        book = driver.book
-        waits = driver.waits.line(driver.lag_max, driver.verdict_latency_max(),
-                                  sum(r.status == 'no_verdict' for r in results))
-        verdict_counts = {'requests': driver.waits.requests, 'unknown': book.unknown,
-                          'duplicates': book.duplicates, 'late': book.late,
-                          'late_filed': late}
+        outcome = _wind_down(stack, nodes, driver, results, log)
     wall = time.monotonic() - start
-    log(f'session: {wall:.1f} s; {waits}')
-    return SessionResult(results, config, true, int(seed), float(rate_hz), wall, samples,
-                         refused, timed_out, record, history, waits, verdict_counts)
+    log(f'session: {wall:.1f} s; {outcome["waits"]}')
+    return SessionResult(results, config, seed=int(seed), rate_hz=float(rate_hz),
+                         wall_time=wall, timed_out=timed_out, recorded=record, **outcome)

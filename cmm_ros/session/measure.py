@@ -39,6 +39,7 @@ from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
 from ..core.simulation.probing import OUTCOMES
 from .driver import DRAIN_LIMIT, SESSION_MAX_SAMPLE_AGE
+from .options import StackOptions
 from .report import load_yaml_record, yaml_record
 from .stack import SessionNodes, Stack, drain, recorder_factory, session_stack
 
@@ -292,6 +293,13 @@ def _counts(requests: Sequence[RequestOutcome]) -> dict[str, int]:
     return out
 
 
+def _counts_line(counts: Mapping[str, int]) -> str:
+    """The one line of a run's :func:`_counts`: contacts, misses, collisions, refusals."""
+    return (f'{counts["contact"]} contact(s), {counts["surface_not_found"]} without surface, '
+            f'{counts["collision"]} collision(s), {counts["refused"] + counts[GUARD_REFUSED]} '
+            f'refused, {counts[TIMED_OUT]} timed out')
+
+
 #: Largest program file copied into the results record, bytes.
 MAX_PROGRAM_TEXT = 1 << 20
 
@@ -410,6 +418,26 @@ def _evaluated(program: Any, contacts: Mapping[str, Any], log: Callable[[str], N
         return []
 
 
+def _record_measure(nodes: SessionNodes, program: Any, requests: Sequence[RequestOutcome],
+                    contacts: Mapping[str, Any], r_eff: float,
+                    log: Callable[[str], None]) -> None:
+    """The :data:`MEASURE_RESULTS_NAME` record (with the program's evaluated
+    characteristics, when there is a program) into the recorder(s) among the nodes."""
+    summaries = _evaluated(program, contacts, log) if program is not None else []
+    for node in nodes.extra:
+        if callable(getattr(node, 'add_record', None)):
+            node.add_record(MEASURE_RESULTS_NAME,
+                            results_record(program, requests, r_eff, summaries))
+
+
+def _probe_values(probe: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Every ``probe.*`` value without the prefix: ``probe``'s, else the default."""
+    from ..nodes.params import probe_specs
+    values = {s.name[len('probe.'):]: s.default for s in probe_specs()}
+    values.update(probe or {})
+    return values
+
+
 def _motion_bound(plans: Sequence[Any], probe: Any, max_speed: float) -> float:
     """A generous bound (s) on the machine time of the plan: transits + searches."""
     pts = np.concatenate([np.asarray(p.points).reshape(-1, 3) for p in plans])
@@ -440,7 +468,7 @@ def run_live(program: Any, workpiece_path: str | Path | None, config: CmmConfig,
     config : CmmConfig
         Nominal configuration of every node.
     machine_seed : int
-        ``simulator.seed``: the virtual machine (true geometry) and its noise.
+        ``simulator.seed``: ``seed`` of :class:`~cmm_ros.session.options.StackOptions`.
     bag_path : Path, optional
         Record the run (every topic, plus :data:`MEASURE_RESULTS_NAME`).
     part_frame : PartFrame, optional
@@ -450,20 +478,14 @@ def run_live(program: Any, workpiece_path: str | Path | None, config: CmmConfig,
         the parameter defaults.
     points : sequence of (name, points (n, 3), normals (n, 3)), optional
         Probe these instead of a program's plan.
-    rate_hz, max_speed, noise_sigma : float
-        The driver's sample rate (Hz), travel speed (m/s) and reading noise (m).
-    executor : {'events', 'single'}
-    viz : bool
-        Also run viz_node (contacts and the workpiece's nominal shapes).
+    rate_hz, max_speed, noise_sigma, executor, viz, true_geometry
+        The simulated stack: :class:`~cmm_ros.session.options.StackOptions` documents each.
     time_limit : float, s, optional
         Bound of the whole measurement (default: three times the planned motion).
     verdict_timeout : float, s
         Bound on the stack's start-up and on each verdict.
     log : callable
-    true_geometry : Geometry, optional
-        The machine as built, given explicitly (``cmm demo`` passes the one its other
-        sessions ran on); default: drawn from ``machine_seed`` around ``config``'s
-        geometry, as interferometer_node draws it.
+        Progress messages.
 
     Returns
     -------
@@ -477,41 +499,33 @@ def run_live(program: Any, workpiece_path: str | Path | None, config: CmmConfig,
         The stack did not come up (no matched guard, no samples).
     """
     from ..core.measure.program import Contacts
-    from ..nodes.params import probe_specs
-    probe_values = {s.name[len('probe.'):]: s.default for s in probe_specs()}
-    probe_values.update(probe or {})
+    probe_values = _probe_values(probe)
     plans = _live_plans(program, points, part_frame)
     r_eff = float(probe_values['tip_radius']) - float(probe_values['pretravel_mean'])
     bound = time_limit if time_limit is not None else _motion_bound(plans, probe_values,
                                                                     max_speed)
+    options = StackOptions(machine_seed, rate_hz, max_speed, noise_sigma, executor,
+                           true_geometry, viz)
     start = time.monotonic()
     meta: dict[str, Any] = {'measure': {
         'program': None if program is None else str(getattr(program, 'name', '')),
         'workpiece': None if workpiece_path is None else str(workpiece_path),
         'probe': dict(probe_values)}}
-    with live_stack(config, workpiece_path, seed=machine_seed, rate_hz=rate_hz,
-                    max_speed=max_speed, noise_sigma=noise_sigma, probe=probe_values,
-                    executor=executor, viz=viz, record=bag_path, metadata=meta,
-                    true_geometry=true_geometry) as (stack, nodes):
+    with live_stack(config, workpiece_path, probe=probe_values, record=bag_path, metadata=meta,
+                    **options.arguments()) as (stack, nodes):
         driver = stack.add(MeasureDriver(r_eff, context=stack.context))
         requests = _drive(stack, nodes, driver, plans, start + verdict_timeout + bound,
                           verdict_timeout, bound, log)
         contacts = {rec.feature: Contacts(np.array([row.centre for row in rec.rows]),
                                           -rec.normals, r_eff) for rec in requests}
         if bag_path is not None:
-            summaries = _evaluated(program, contacts, log) if program is not None else []
-            for node in nodes.extra:
-                if callable(getattr(node, 'add_record', None)):
-                    node.add_record(MEASURE_RESULTS_NAME,
-                                    results_record(program, requests, r_eff, summaries))
+            _record_measure(nodes, program, requests, contacts, r_eff, log)
         diag = {'driver': nodes.interferometer.probing_status(),
                 'kinematics_contacts': nodes.kinematics.contacts,
                 'unmatched': dict(driver.unmatched)}
         true = nodes.interferometer.true_geometry
     counts = _counts(requests)
-    log(f'{counts["contact"]} contact(s), {counts["surface_not_found"]} without surface, '
-        f'{counts["collision"]} collision(s), {counts["refused"] + counts[GUARD_REFUSED]} '
-        f'refused, {counts[TIMED_OUT]} timed out')
+    log(_counts_line(counts))
     return LiveResult(contacts, requests, counts, true, int(machine_seed), bag_path,
                       time.monotonic() - start, diag)
 
