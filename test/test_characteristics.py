@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _shared_fit_data import EXACT, TIP, exact_cylinder, exact_plane, exact_sphere
 
 from cmm_ros.core.measure.alignment import PartFrame
 from cmm_ros.core.measure.characteristics import (
@@ -21,18 +22,8 @@ from cmm_ros.core.measure.characteristics import (
     perpendicularity,
     position,
 )
-from cmm_ros.core.measure.features import (
-    fit_circle,
-    fit_cone,
-    fit_cylinder,
-    fit_line,
-    fit_plane,
-    fit_point,
-    fit_sphere,
-)
+from cmm_ros.core.measure.features import fit_circle, fit_cone, fit_line, fit_point, fit_sphere
 
-TIP = 2.5e-4
-EXACT = 1e-12
 RNG = np.random.default_rng(7)
 Q, _ = np.linalg.qr(RNG.normal(size=(3, 3)))
 ROT = Q if np.linalg.det(Q) > 0 else -Q          # a general orientation of the part
@@ -46,29 +37,15 @@ def turn(axis: np.ndarray, v: np.ndarray, a: float) -> np.ndarray:
 
 
 def plane(point: np.ndarray, normal: np.ndarray, n: int = 12):
-    u = np.cross(normal, [0.3, 0.5, 0.8])
-    u /= np.linalg.norm(u)
-    v = np.cross(normal, u)
-    uv = RNG.uniform(-2e-3, 2e-3, (n, 2))
-    pts = point + uv[:, :1] * u + uv[:, 1:] * v + TIP * normal
-    return fit_plane(pts, TIP, np.tile(-normal, (n, 1)))
+    return exact_plane(RNG, point, normal, n)
 
 
 def sphere(centre: np.ndarray, r: float = 1e-3):
-    u = RNG.normal(size=(20, 3))
-    u /= np.linalg.norm(u, axis=1)[:, None]
-    return fit_sphere(centre + (r + TIP) * u, TIP, -u)
+    return exact_sphere(RNG, centre, r, n=20)
 
 
 def cylinder(point: np.ndarray, axis: np.ndarray, r: float = 1e-3, inner: bool = True):
-    u = np.cross(axis, [0.3, 0.5, 0.8])
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
-    phi = RNG.uniform(0, 2 * np.pi, 24)
-    h = RNG.uniform(-2e-3, 2e-3, 24)
-    radial = np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v
-    s = -1.0 if inner else 1.0
-    return fit_cylinder(point + h[:, None] * axis + (r + s * TIP) * radial, TIP, -s * radial)
+    return exact_cylinder(RNG, point, axis, r, inner, n=24)
 
 
 def circle(centre: np.ndarray, normal: np.ndarray, r: float = 1e-3):

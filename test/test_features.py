@@ -13,6 +13,19 @@ import warnings
 
 import numpy as np
 import pytest
+from _shared_fit_data import (
+    EXACT,
+    TIP,
+    circle_data,
+    cone_data,
+    cylinder_data,
+    cylinder_frame,
+    place,
+    plane_data,
+    rotation,
+    sphere_data,
+    unit_rows,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
@@ -28,85 +41,25 @@ from cmm_ros.core.measure.features import (
     fit_sphere,
 )
 
-TIP = 2.5e-4
-EXACT = 1e-12          # m (and rad for unit vectors)
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True)
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
-
-
-def rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
-
-
-def place(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A random rotation and a point of the measuring volume (m)."""
-    return rotation(rng), np.array([0.0, 0.0, 0.4]) + rng.uniform(-0.03, 0.03, 3)
 
 
 def up_to_sign(a: np.ndarray, b: np.ndarray) -> float:
     return float(min(np.abs(a - b).max(), np.abs(a + b).max()))
 
 
-def unit_rows(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-# ------------------------------------------------------------------ exact surfaces
-def sphere_data(rng, centre, radius, inner, n=25, r=TIP, cap=True):
-    """Tip centres and approach directions (into the material) on a sphere."""
-    u = unit_rows(rng.normal(size=(n, 3)))
-    if cap:   # the half facing the probe (-z), as a real ball is probed
-        u[:, 2] = -np.abs(u[:, 2])
-    out = -1.0 if inner else 1.0       # outward normal = out * u
-    return centre + (radius + out * r) * u, -out * u
-
-
-def cylinder_frame(rot):
-    return rot[:, 0], rot[:, 1], rot[:, 2]
-
-
-def cylinder_data(rng, point, rot, radius, inner, n=30, length=4e-3, r=TIP):
-    e1, e2, ax = cylinder_frame(rot)
-    phi = rng.uniform(0, 2 * np.pi, n)
-    h = rng.uniform(-length / 2, length / 2, n)
-    radial = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
-    out = -1.0 if inner else 1.0
-    return point + h[:, None] * ax + (radius + out * r) * radial, -out * radial
-
-
-def cone_data(rng, point, rot, radius, half_angle, inner, n=30, length=2e-3, r=TIP):
-    """Radius ``radius + h tan(half_angle)`` at ``point + h * axis``."""
-    e1, e2, ax = cylinder_frame(rot)
-    phi = rng.uniform(0, 2 * np.pi, n)
-    h = rng.uniform(-length / 2, length / 2, n)
-    radial = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
-    normal = np.cos(half_angle) * radial - np.sin(half_angle) * ax   # out of a pin
-    if inner:
-        normal = -normal
-    surface = point + h[:, None] * ax + (radius + h * np.tan(half_angle))[:, None] * radial
-    return surface + r * normal, -normal
-
-
-def plane_data(rng, point, rot, n=20, size=4e-3, r=TIP):
-    """Material plane through ``point`` with outward normal ``rot[:, 2]``."""
-    uv = rng.uniform(-size / 2, size / 2, (n, 2))
-    normal = rot[:, 2]
-    pts = point + uv[:, :1] * rot[:, 0] + uv[:, 1:] * rot[:, 1] + r * normal
-    return pts, np.tile(-normal, (n, 1))
-
-
 def fitted_plane(rng, point, rot):
     return fit_plane(*plane_data(rng, point, rot)[:1], TIP, plane_data(rng, point, rot)[1])
 
 
-def circle_data(rng, centre, rot, radius, inner, n=16, r=TIP):
-    e1, e2, _ = cylinder_frame(rot)
-    phi = np.sort(rng.uniform(0, 2 * np.pi, n))
-    radial = np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2
-    out = -1.0 if inner else 1.0
-    return centre + (radius + out * r) * radial, -out * radial
+def placed_data(seed, data, *shape, inner):
+    """The generator of ``seed``, a random placement ``rot, point`` of it and the exact data
+    ``data(rng, point, rot, *shape, inner)`` (tip centres, approach directions) there."""
+    rng = np.random.default_rng(seed)
+    rot, point = place(rng)
+    pts, dirs = data(rng, point, rot, *shape, inner)
+    return rng, rot, point, pts, dirs
 
 
 # ------------------------------------------------------------------ exact fits
@@ -126,9 +79,7 @@ def test_sphere_exact(inner: bool) -> None:
 
 @pytest.mark.parametrize('inner', [False, True])
 def test_cylinder_exact(inner: bool) -> None:
-    rng = np.random.default_rng(2)
-    rot, point = place(rng)
-    pts, dirs = cylinder_data(rng, point, rot, 1.5e-3, inner)
+    _, rot, point, pts, dirs = placed_data(2, cylinder_data, 1.5e-3, inner=inner)
     f = fit_cylinder(pts, TIP, dirs)
     ax = rot[:, 2]
     assert f.inner is inner
@@ -143,10 +94,8 @@ def test_cylinder_exact(inner: bool) -> None:
 
 @pytest.mark.parametrize('inner', [False, True])
 def test_cone_exact(inner: bool) -> None:
-    rng = np.random.default_rng(3)
-    rot, point = place(rng)
     theta = 0.4
-    pts, dirs = cone_data(rng, point, rot, 1.5e-3, theta, inner)
+    _, rot, point, pts, dirs = placed_data(3, cone_data, 1.5e-3, theta, inner=inner)
     f = fit_cone(pts, TIP, dirs)
     ax = rot[:, 2]
     assert f.inner is inner
@@ -162,9 +111,7 @@ def test_cone_exact(inner: bool) -> None:
 
 @pytest.mark.parametrize('inner', [False, True])
 def test_circle_exact_in_own_plane_and_given_plane(inner: bool) -> None:
-    rng = np.random.default_rng(4)
-    rot, centre = place(rng)
-    pts, dirs = circle_data(rng, centre, rot, 2e-3, inner)
+    rng, rot, centre, pts, dirs = placed_data(4, circle_data, 2e-3, inner=inner)
     f = fit_circle(pts, TIP, dirs)
     assert f.inner is inner
     assert np.abs(f.centre - centre).max() < EXACT

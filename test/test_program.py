@@ -116,15 +116,16 @@ def test_validation_names_the_key_path(path: tuple[Any, ...], value: Any, match:
         program_from_dict(_edit(path, value))
 
 
-def test_bad_files(tmp_path: Path) -> None:
-    with pytest.raises(ProgramError, match='cannot read program'):
-        load_program(tmp_path / 'missing.yaml')
+@pytest.mark.parametrize(('text', 'match'), [
+    (None, 'cannot read program'),                  # no file
+    ('program: [unclosed\n', 'not valid YAML'),
+    ('prog: {}\n', r'\.prog: unknown key'),
+])
+def test_bad_files(tmp_path: Path, text: str | None, match: str) -> None:
     bad = tmp_path / 'bad.yaml'
-    bad.write_text('program: [unclosed\n')
-    with pytest.raises(ProgramError, match='not valid YAML'):
-        load_program(bad)
-    bad.write_text('prog: {}\n')
-    with pytest.raises(ProgramError, match=r'\.prog: unknown key'):
+    if text is not None:
+        bad.write_text(text)
+    with pytest.raises(ProgramError, match=match):
         load_program(bad)
 
 

@@ -83,13 +83,17 @@ def _check_contacts(wp: Workpiece, start: np.ndarray, d: np.ndarray, max_travel:
     return int(hit.sum())
 
 
+def _touched(feature: object, rays: int, seed: int, tol: float) -> int:
+    """:func:`_check_contacts` of ``rays`` seeded rays at the feature alone: the touches."""
+    wp = Workpiece('w', (feature,))  # type: ignore[arg-type]
+    start, d = _rays(rays, seed)
+    return _check_contacts(wp, start, d, 0.03, tol)
+
+
 # ----------------------------------------------------------------- exact contact
 @pytest.mark.parametrize('feature', EXACT, ids=lambda f: f.name)
 def test_exact_contact_on_exact_primitives(feature: object) -> None:
-    wp = Workpiece('w', (feature,))  # type: ignore[arg-type]
-    start, d = _rays(600, 1)
-    hits = _check_contacts(wp, start, d, 0.03, 1e-12)
-    assert hits > 100
+    assert _touched(feature, 600, 1, 1e-12) > 100
 
 
 def test_sphere_contact_is_the_closed_form() -> None:
@@ -149,10 +153,7 @@ def test_distance_matches_brute_force_on_the_surface() -> None:
 # ------------------------------------------------------------------- form error
 @pytest.mark.parametrize('feature', FORMED, ids=lambda f: f.name)
 def test_formed_contact_is_at_tip_radius_of_the_true_surface(feature: object) -> None:
-    wp = Workpiece('w', (feature,))  # type: ignore[arg-type]
-    start, d = _rays(300, 2)
-    hits = _check_contacts(wp, start, d, 0.03, 2e-12)
-    assert hits > 50
+    assert _touched(feature, 300, 2, 2e-12) > 50
 
 
 def test_formed_rays_grazing_a_rim_are_followed_to_the_far_wall() -> None:
