@@ -41,6 +41,11 @@ def frame(normal: np.ndarray) -> np.ndarray:
     return np.column_stack([u, np.cross(normal, u), normal])
 
 
+def up_to_sign(a: np.ndarray, b: np.ndarray) -> float:
+    """Max abs difference of two unit vectors, the sign of ``b`` free."""
+    return float(min(np.abs(a - b).max(), np.abs(a + b).max()))
+
+
 def unit_rows(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
