@@ -26,11 +26,16 @@ class CsyMethods(DmeBase):
     # from MotionMethods (the daemon)
     _daemon_shift: Callable[[], None]
 
+    def _csy_arg(self, cmd: Command, n_args: int, usage: str) -> str:
+        """The coordinate system named first of ``cmd``'s ``n_args`` arguments; 0502 with
+        ``usage`` for another number of arguments."""
+        if len(cmd.args) != n_args:
+            raise DmeError(502, usage)
+        return self._name_arg(cmd.args[0], cmd.name)
+
     @handles('SetCoordSystem')
     def _set_coord_system(self, cmd: Command, out: Out) -> None:
-        if len(cmd.args) != 1:
-            raise DmeError(502, 'SetCoordSystem takes one system')
-        name = self._name_arg(cmd.args[0], 'SetCoordSystem')
+        name = self._csy_arg(cmd, 1, 'SetCoordSystem takes one system')
         if name not in CHAIN:
             raise DmeError(509, f'no coordinate system {name!r} (MachineCsy, '
                                 'MultipleArmCsy, MoveableMachineCsy, PartCsy)')
@@ -44,9 +49,7 @@ class CsyMethods(DmeBase):
 
     @handles('SetCsyTransformation')
     def _set_csy_transformation(self, cmd: Command, out: Out) -> None:
-        if len(cmd.args) != 7:
-            raise DmeError(502, 'SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)')
-        name = self._name_arg(cmd.args[0], 'SetCsyTransformation')
+        name = self._csy_arg(cmd, 7, 'SetCsyTransformation(csy, X0, Y0, Z0, Theta, Psi, Phi)')
         if name not in _SETTABLE_CSY:
             raise DmeError(509, f'{name} has no settable transformation')
         v = [self._value(a, 'SetCsyTransformation') for a in cmd.args[1:]]
@@ -60,9 +63,7 @@ class CsyMethods(DmeBase):
 
     @handles('GetCsyTransformation')
     def _get_csy_transformation(self, cmd: Command, out: Out) -> None:
-        if len(cmd.args) != 1:
-            raise DmeError(502, 'GetCsyTransformation takes one system')
-        name = self._name_arg(cmd.args[0], 'GetCsyTransformation')
+        name = self._csy_arg(cmd, 1, 'GetCsyTransformation takes one system')
         if name == 'MachineCsy':
             t = Transformation()
         elif name in _SETTABLE_CSY:

@@ -73,21 +73,22 @@ class ToolMethods(DmeBase):
             self.found_tool = 'UnDefTool'
             raise
 
-    @handles('ChangeTool')
-    def _change_tool(self, cmd: Command, out: Out) -> None:
+    def _tool_to_set(self, cmd: Command) -> str:
+        """The known tool that ChangeTool or SetTool names (never BaseTool)."""
         name = self._string_arg(cmd)
         if name == 'BaseTool':
-            raise DmeError(509, 'ChangeTool to BaseTool')
-        self.tool = self._known_tool(name)
+            raise DmeError(509, f'{cmd.name} to BaseTool')
+        return self._known_tool(name)
+
+    @handles('ChangeTool')
+    def _change_tool(self, cmd: Command, out: Out) -> None:
+        self.tool = self._tool_to_set(cmd)
         self._reset_tool(self.tool)
         self._daemon_shift()
 
     @handles('SetTool')
     def _set_tool(self, cmd: Command, out: Out) -> None:
-        name = self._string_arg(cmd)
-        if name == 'BaseTool':
-            raise DmeError(509, 'SetTool to BaseTool')
-        self.tool = self._known_tool(name)
+        self.tool = self._tool_to_set(cmd)
 
     @handles('GetChangeToolAction')
     def _change_tool_action(self, cmd: Command, out: Out) -> None:
