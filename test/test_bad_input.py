@@ -584,3 +584,32 @@ def test_implausibly_small_covariance_is_refused_and_the_guard_stays_armed(
                    and 'config_warning' in diag_values(st)
                    for st in statuses(diags, node.get_fully_qualified_name()))
     wait_for(warned, 10.0, h.spin, 'WARN with config_warning on /diagnostics')
+
+
+def test_a_refused_node_leaves_the_graph_before_its_error_propagates(ros_context) -> None:
+    """A node whose parameters are refused releases its rcl handles at once: not when the
+    garbage collector reaches the half-built object, which the traceback keeps alive."""
+    import gc
+    import uuid
+
+    import rclpy
+    watcher = rclpy.create_node('refusal_watcher', context=ros_context)
+
+    def ours() -> list[str]:  # this process's nodes are in its graph at once (no discovery)
+        return [n for n, _ in watcher.get_node_names_and_namespaces() if tag in n]
+
+    tag = uuid.uuid4().hex[:8]
+    gc.disable()  # nothing but the fix may release the refused node
+    try:
+        accepted = KinematicsNode(f'accepted_{tag}', context=ros_context)
+        assert ours() == [f'accepted_{tag}']  # the check sees a node at once...
+        accepted.destroy_node()
+        assert ours() == []  # ...and its leaving
+        for cls in (KinematicsNode, WorkspaceGuardNode):
+            with pytest.raises(ParameterError, match=r'tolerance\.leg'):
+                cls(f'refused_{tag}', context=ros_context, parameter_overrides=[
+                    Parameter('tolerance.leg', value=[-1.0, 0.0, 0.0])])
+            assert ours() == [], cls.__name__
+    finally:
+        gc.enable()
+        watcher.destroy_node()

@@ -11,6 +11,7 @@ names, so that a subscriber states only the topic and its callback.
 
 from __future__ import annotations
 
+import functools
 import importlib
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -108,3 +109,25 @@ class StackNode(Node):
                  on_change: Callable[[NodeParameters], None] | None = None, **kwargs: Any):
         super().__init__(node_name, **kwargs)
         self.params = NodeParameters(self, specs, check=check, on_change=on_change)
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """A node whose construction raises (a refused parameter, a workpiece that does
+        not load) leaves the graph before the error propagates: its rcl handles are
+        released at once, not whenever the garbage collector reaches the half-built
+        object (while a traceback holds it, it would stay on the graph with its
+        parameter services)."""
+        super().__init_subclass__(**kwargs)
+        if '__init__' not in cls.__dict__:
+            return
+        init = cls.__init__
+
+        @functools.wraps(init)
+        def construct(self: StackNode, *args: Any, **kw: Any) -> None:
+            try:
+                init(self, *args, **kw)
+            except BaseException:
+                if getattr(self, 'handle', None) is not None:
+                    Node.destroy_node(self)  # the base's only: the subclass is half-built
+                raise
+
+        cls.__init__ = construct  # type: ignore[method-assign]
