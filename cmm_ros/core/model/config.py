@@ -23,17 +23,14 @@ default, which the commands that reproduce the source use; the live stack
 uncertainty of a machine built anywhere within +-eps: ``rectangular``
 (sigma = eps / sqrt 3, GUM 4.3.7), chosen by the coverage test (docs/uncertainty.md).
 
-The tolerance flows in one form, one way, through this module: the parameters become
-:class:`Tolerances` (:func:`config_from_parameters`), :class:`CmmConfig` builds and
-validates Lambda_p once (:attr:`CmmConfig.lambda_p`, a :class:`ParameterCovariance`:
-diagonal, kept as its 15 variances and never densified, or a full
-``tolerance.covariance`` such as a calibration's posterior, checked once: finite,
-symmetric, non-negative variances, positive semi-definite; a full matrix whose
-off-diagonal entries are all exactly zero is kept as diagonal), and
-:func:`~cmm_ros.core.model.kinematics_model.published_model` hands it, with the reading
-noise added by :meth:`ParameterCovariance.with_reading_noise`, to the
-:class:`~cmm_ros.core.model.kinematics_model.KinematicsModel` that maps it once to its
-kinematic form (the leg blocks' variances, or the 9 x 9 form over (a_i, b_i, o_i)).
+The tolerance flows one way, in one form at each step, through this module: the
+parameters become :class:`Tolerances` (:func:`config_from_parameters`); :class:`CmmConfig`
+builds and validates Lambda_p once (:attr:`CmmConfig.lambda_p`, a
+:class:`ParameterCovariance`: the tolerances' 15 variances, never densified, or a full
+``tolerance.covariance`` checked once); the kinematics model's factory
+(:func:`~cmm_ros.core.model.kinematics_model.published_model`) adds the reading noise
+(:meth:`ParameterCovariance.with_reading_noise`) and maps it once to its kinematic form.
+test/test_tolerance_route.py follows the route at run time.
 
 Canonical parameter order: :mod:`cmm_ros.core.model.layout`. Pure Python/numpy; the nodes
 declare the same names as ROS parameters.
