@@ -610,6 +610,13 @@ def test_a_refused_node_leaves_the_graph_before_its_error_propagates(ros_context
                 cls(f'refused_{tag}', context=ros_context, parameter_overrides=[
                     Parameter('tolerance.leg', value=[-1.0, 0.0, 0.0])])
             assert ours() == [], cls.__name__
+        # the tools too: a recorder without its output, a replay without its bag
+        from cmm_ros.nodes.recorder_node import SessionRecorder
+        from cmm_ros.nodes.replay_node import BagReplay
+        for tool, what in ((SessionRecorder, 'output'), (BagReplay, 'bag')):
+            with pytest.raises(ParameterError, match=f'{what}: no'):
+                tool(node_name=f'refused_{tag}', context=ros_context)
+            assert ours() == [], tool.__name__
     finally:
         gc.enable()
         watcher.destroy_node()

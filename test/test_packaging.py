@@ -28,7 +28,7 @@ EXECUTABLES = (*registry.executables(), 'cmm')
 
 #: The package's base classes of nodes (``cmm_ros.nodes.node_base``): not nodes themselves,
 #: a subclass of one is a node as a ``Node`` subclass is.
-NODE_BASES = {'StackNode'}
+NODE_BASES = {'GuardedNode', 'StackNode'}
 
 
 def _defined_nodes() -> set[tuple[str, str]]:

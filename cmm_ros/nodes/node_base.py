@@ -1,12 +1,14 @@
-"""What the stack's nodes share: :class:`StackNode`, :func:`subscribe`, :func:`message_class`.
+"""What the stack's nodes share: :class:`GuardedNode`, :class:`StackNode`, :func:`subscribe`.
 
-:class:`StackNode` is the base of the parameterised nodes (interferometer, kinematics,
-workspace guard, viz, I++ DME server): it constructs the ``rclpy`` node and declares,
-checks and tracks its ROS parameters (:class:`~.params.NodeParameters`) as
-``self.params``, so that a node's own ``__init__`` starts from its values.
-:func:`subscribe` subscribes a node to topics of the stack's table
-(:data:`cmm_ros.wire.TOPICS`), each with the message type and the QoS profile its row
-names, so that a subscriber states only the topic and its callback.
+:class:`GuardedNode` is the base of every node of the stack: one whose construction
+raises leaves the graph at once. :class:`StackNode` is the base of the parameterised
+nodes (interferometer, kinematics, workspace guard, viz, I++ DME server): it constructs
+the ``rclpy`` node and declares, checks and tracks its ROS parameters
+(:class:`~.params.NodeParameters`) as ``self.params``, so that a node's own ``__init__``
+starts from its values. :func:`subscribe` subscribes a node to topics of the stack's
+table (:data:`cmm_ros.wire.TOPICS`), each with the message type and the QoS profile its
+row names, so that a subscriber states only the topic and its callback;
+:func:`message_class` imports a message class by its type name.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from ..wire import TOPICS
 from .params import NodeParameters, ParamSpec
 from .qos import command_qos, data_qos
 
-__all__ = ['StackNode', 'subscribe', 'message_class', 'SUBSCRIBER_QOS']
+__all__ = ['GuardedNode', 'StackNode', 'subscribe', 'message_class', 'SUBSCRIBER_QOS']
 
 #: The subscriber profile of each QoS kind of :class:`cmm_ros.wire.Topic` that
 #: :func:`subscribe` serves (``data`` with the default depth, :data:`.qos.DEFAULT_DEPTH`).
@@ -72,7 +74,37 @@ def subscribe(node: Node, callbacks: Mapping[str, Callable[[Any], None]]) -> Non
                                  SUBSCRIBER_QOS[row.qos]())
 
 
-class StackNode(Node):
+class GuardedNode(Node):
+    """An ``rclpy`` node that leaves the graph when its construction raises.
+
+    A node whose ``__init__`` raises (a refused parameter, a bag or workpiece that does
+    not load) releases its rcl handles before the error propagates, not whenever the
+    garbage collector reaches the half-built object: while a traceback holds it, it would
+    stay on the graph with its parameter services. Every subclass's ``__init__`` is
+    wrapped (:meth:`__init_subclass__`); on an exception only the ``rclpy`` base is
+    destroyed, since the subclass is half-built.
+    """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Wrap the subclass's own ``__init__``: destroy the base node if it raises."""
+        super().__init_subclass__(**kwargs)
+        if '__init__' not in cls.__dict__:
+            return
+        init = cls.__init__
+
+        @functools.wraps(init)
+        def construct(self: GuardedNode, *args: Any, **kw: Any) -> None:
+            try:
+                init(self, *args, **kw)
+            except BaseException:
+                if getattr(self, 'handle', None) is not None:
+                    Node.destroy_node(self)  # the base's only: the subclass is half-built
+                raise
+
+        cls.__init__ = construct  # type: ignore[method-assign,assignment]
+
+
+class StackNode(GuardedNode):
     """A node of the stack with its ROS parameters (``self.params``).
 
     Every subclass is constructed as ``Cls(node_name=NAME, **kwargs)``: ``node_name``
@@ -110,24 +142,3 @@ class StackNode(Node):
         super().__init__(node_name, **kwargs)
         self.params = NodeParameters(self, specs, check=check, on_change=on_change)
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        """A node whose construction raises (a refused parameter, a workpiece that does
-        not load) leaves the graph before the error propagates: its rcl handles are
-        released at once, not whenever the garbage collector reaches the half-built
-        object (while a traceback holds it, it would stay on the graph with its
-        parameter services)."""
-        super().__init_subclass__(**kwargs)
-        if '__init__' not in cls.__dict__:
-            return
-        init = cls.__init__
-
-        @functools.wraps(init)
-        def construct(self: StackNode, *args: Any, **kw: Any) -> None:
-            try:
-                init(self, *args, **kw)
-            except BaseException:
-                if getattr(self, 'handle', None) is not None:
-                    Node.destroy_node(self)  # the base's only: the subclass is half-built
-                raise
-
-        cls.__init__ = construct  # type: ignore[method-assign]

@@ -54,7 +54,6 @@ from pathlib import Path
 from typing import Any
 
 from rclpy.exceptions import InvalidTopicNameException
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -65,7 +64,7 @@ from ..bag.tf import write_static_transforms
 from ..bag.writer import BagWriteError, BagWriter, in_use
 from ..wire import topic_types
 from . import MainHooks, run_node
-from .node_base import message_class
+from .node_base import GuardedNode, message_class
 from .params import ParameterError, ParamSpec
 from .qos import DEFAULT_DEPTH
 from .rclpy_adapter import MESSAGE_INFO_EXECUTOR, AdapterError, QueuedTaker, rcl_error
@@ -138,7 +137,7 @@ def recorder_qos(depth: int) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-class SessionRecorder(Node):
+class SessionRecorder(GuardedNode):
     """Record topics raw to an MCAP file.
 
     Every setting is a read-only ROS parameter (:func:`node_specs`: ``output``,

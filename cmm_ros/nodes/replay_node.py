@@ -42,7 +42,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
 from ..bag.qos import replay_profile
@@ -51,6 +50,7 @@ from ..bag.tf import TF_TYPE
 from ..bag.trust import UntrustedBag, check_topic
 from ..wire import COMMAND_TOPICS
 from . import MainHooks, run_node
+from .node_base import GuardedNode
 from .params import ParameterError
 from .replay_params import NAME, _build_parser, _explicit_overrides, cli_overrides, node_specs
 from .tool_params import ToolParameters
@@ -77,7 +77,7 @@ def trusted_message_class(info: Any) -> Any:
                            f'class here ({exc})') from None
 
 
-class BagReplay(Node):
+class BagReplay(GuardedNode):
     """Replay an MCAP bag.
 
     Every setting is a read-only ROS parameter (:func:`node_specs`); an argument given

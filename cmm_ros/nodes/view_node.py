@@ -20,13 +20,13 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..bag.schemas import message_definition
 from ..bag.tf import TF_STATIC, TF_TYPE, encode_tf_message, static_transforms, tf_message_definition
 from ..ippdme.server import is_loopback as is_loopback_host
 from ..view_gate import DEFAULT_MAX_CLIENTS, ViewGate
+from .node_base import GuardedNode
 from .recorder_node import LATCHED_TOPICS, STACK_TOPIC_TYPES, message_class
 
 __all__ = ['FoxgloveBridge', 'start_server']
@@ -76,7 +76,7 @@ class _Listener(_listener_base()):  # type: ignore[misc]
             self.bridge.resend_latched(str(channel.topic))
 
 
-class FoxgloveBridge(Node):
+class FoxgloveBridge(GuardedNode):
     """Bridge the stack's topics to foxglove-sdk channels, throttled.
 
     Parameters
