@@ -6,7 +6,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,7 @@ def add_command(sub: argparse._SubParsersAction, name: str, func: Any, *,
                 point: bool | Sequence[float] = False, config: bool = True,
                 output: bool = True, plot: bool | str = False,
                 json_help: str = 'machine-readable output, SI units',
+                simulation: Mapping[str, str] | None = None,
                 **parser_kw: Any) -> argparse.ArgumentParser:
     """A sub-command ``name`` run by ``func(args)`` with the usual options.
 
@@ -76,6 +77,9 @@ def add_command(sub: argparse._SubParsersAction, name: str, func: Any, *,
         With ``output``: add ``--plot`` (a str is its help).
     json_help : str
         With ``output``: the help of ``--json``.
+    simulation : dict of str to str, optional
+        The options of a run on the seeded virtual machine that come next, as
+        :func:`add_simulation_arguments`' keywords (``{'seed': HELP}``...).
     **parser_kw
         ``help``, ``description``... of the sub-parser; the description defaults to
         ``func``'s docstring (one home for what the command does).
@@ -91,6 +95,8 @@ def add_command(sub: argparse._SubParsersAction, name: str, func: Any, *,
         add_config_arguments(p)
     if output:
         add_output_arguments(p, plot=plot, json_help=json_help)
+    if simulation:
+        add_simulation_arguments(p, **simulation)
     p.set_defaults(func=func)
     return p
 

@@ -36,11 +36,10 @@ from .calibrate import covariance_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub, 'acceptance-test', _acceptance, plot=True,
-        help='virtual ISO 10360-2 length test: E0 of one set of 5 lengths in 7 positions x 3, '
-             'ISO 14253-1 decision (pass / undecided / fail)')
-    add_simulation_arguments(p, seed='virtual machine seed')
+    p = add_command(sub, 'acceptance-test', _acceptance, plot=True,
+                    simulation={'seed': 'virtual machine seed'},
+                    help='virtual ISO 10360-2 length test: E0 of one set of 5 lengths in 7 '
+                         'positions x 3, ISO 14253-1 decision (pass / undecided / fail)')
     p.add_argument('--nominal-config', type=Path, metavar='FILE',
                    help='nominal configuration the virtual machine is drawn from (default: '
                         'recorded in the calibration\'s covariance file, else the preset)')

@@ -110,10 +110,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         'significantly larger than the stated uncertainties predict, instead '
                         'of widening its covariance by the Birge ratio squared')
 
-    p = add_command(
-        sub, 'calibration-plan', _plan, config=False, output=False,
-        help='write a session plan probing an artifact in 5 placements')
-    add_simulation_arguments(p, artifact='', seed='seed of the virtual set-up')
+    p = add_command(sub, 'calibration-plan', _plan, config=False, output=False,
+                    simulation={'artifact': '', 'seed': 'seed of the virtual set-up'},
+                    help='write a session plan probing an artifact in 5 placements')
     p.add_argument('--dwell', type=float, default=0.3, help='dwell per sphere, s')
     p.add_argument('--out', type=Path, required=True, metavar='PLAN.yaml')
 
@@ -324,11 +323,43 @@ def write_calibration(result: CalibrationResult, config: CmmConfig, out: Path,
 
 
 # ---------------------------------------------------------------- handlers
-def _load_artifact(path: Path) -> Artifact:
+def load_artifact_file(path: Path) -> Artifact:
+    """The artifact described in ``path`` (an ``--artifact`` option); a file that cannot be
+    read or is not a valid description is a :class:`CliError` (one line, exit 2)."""
     try:
         return load_artifact(path)
     except ArtifactError as exc:
         raise CliError(str(exc)) from exc
+
+
+def simulated_probing(art: Artifact, true: Geometry, seed: int, *, samples: int,
+                      noise_sigma: float, error_scale: float | None = None) -> ProbingData:
+    """``cmm calibrate --simulate``'s probing data (``cmm position-test`` calibrates alike).
+
+    Parameters
+    ----------
+    art : Artifact
+        Probed in the 5 placements of the virtual set-up of ``seed``.
+    true : Geometry
+        The virtual machine.
+    seed : int
+        Seed of the set-up and of the noise stream ``[seed, STREAM_PROBING]``.
+    samples : int
+        Readings averaged per probed sphere.
+    noise_sigma : float, m
+        Interferometer noise per reading; the dwell sigmas are floored at it.
+    error_scale : float, optional
+        The artifact's true errors are this many times its certificate's
+        (``--artifact-error-scale``); None: as drawn.
+    """
+    poses, true_centres = virtual_setup(art, standard_plate_poses(), seed)
+    if error_scale is not None:
+        true_centres = scaled_artifact_errors(art, true_centres, error_scale)
+    data = simulate_probing(art, true, poses, np.random.default_rng([seed, STREAM_PROBING]),
+                            true_centres=true_centres, samples=samples,
+                            noise_sigma=noise_sigma,
+                            source=f'simulate seed={seed} (pure simulator)')
+    return dwell_sigma_floor(data, noise_sigma, samples)
 
 
 def _um(x: Any) -> Any:
@@ -342,7 +373,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     covariance report.
     """
     cfg = config_from_args(args, live=True)
-    art = _load_artifact(args.artifact)
+    art = load_artifact_file(args.artifact)
     extra: dict[str, Any] = {}
     validation: dict[str, Any] | None = None
     true = None
@@ -352,17 +383,11 @@ def _calibrate(args: argparse.Namespace) -> int:
         if args.samples < 2:
             raise CliError(f'--samples must be >= 2, got {args.samples}')
         true = virtual_machine(cfg.geometry, cfg.tolerances, args.seed)
-        poses, true_centres = virtual_setup(art, standard_plate_poses(), args.seed)
         scale = args.artifact_error_scale
         if not (math.isfinite(scale) and scale >= 0):
             raise CliError(f'--artifact-error-scale must be finite and >= 0, got {scale}')
-        true_centres = scaled_artifact_errors(art, true_centres, scale)
-        data = simulate_probing(art, true, poses,
-                                np.random.default_rng([args.seed, STREAM_PROBING]),
-                                true_centres=true_centres, samples=args.samples,
-                                noise_sigma=args.noise,
-                                source=f'simulate seed={args.seed} (pure simulator)')
-        data = dwell_sigma_floor(data, args.noise, args.samples)
+        data = simulated_probing(art, true, args.seed, samples=args.samples,
+                                 noise_sigma=args.noise, error_scale=scale)
         extra['simulator'] = {'seed': args.seed, 'samples': args.samples,
                               'artifact_error_scale': scale,
                               'noise_sigma': args.noise, 'true_geometry': true.to_dict()}
@@ -387,7 +412,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     extra['misfit'] = fit_check.summary()
 
     if true is not None:
-        val = _load_artifact(args.validation_artifact)
+        val = load_artifact_file(args.validation_artifact)
         vref = val.realise(np.random.default_rng([args.seed, STREAM_VALIDATION]))
         validation = {'artifact': val.name, 'pose': {'rotvec': VALIDATION_POSE.rotvec,
                                                      'translation': VALIDATION_POSE.translation}}
@@ -506,7 +531,7 @@ def _plan(args: argparse.Namespace) -> int:
     (physical positions: placement errors and the artifact's calibration errors included;
     unknown to cmm calibrate).
     """
-    art = _load_artifact(args.artifact)
+    art = load_artifact_file(args.artifact)
     if not (math.isfinite(args.dwell) and args.dwell > 0):
         raise CliError(f'--dwell must be > 0 s, got {args.dwell}')
     poses, true_centres = virtual_setup(art, standard_plate_poses(), args.seed)

@@ -38,10 +38,8 @@ from ._common import table as make_table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub, 'coverage', _coverage,
-        help='fraction of true errors inside the published 95 %% region, before '
-                         'and after calibration')
+    p = add_command(sub, 'coverage', _coverage, help='fraction of true errors inside the '
+                    'published 95 %% region, before and after calibration')
     p.add_argument('--machines', type=int, default=1000, metavar='N',
                    help='machines for the uncalibrated coverage (default 1000)')
     p.add_argument('--calibrations', type=int, default=20, metavar='M',
@@ -86,13 +84,10 @@ def _pooled(label: str, res: CoverageResult) -> str:
 def _after_calibration(args: argparse.Namespace, cfg: Any, pts: Any, quiet: bool | None
                        ) -> tuple[list[str], dict[str, Any]]:
     """The lines and JSON of the coverage after the M seeded calibrations."""
-    from ..core.calibration.artifact import ArtifactError, load_artifact
+    from .calibrate import load_artifact_file
     lines: list[str] = []
     data: dict[str, Any] = {}
-    try:
-        art = load_artifact(args.artifact)
-    except ArtifactError as exc:
-        raise CliError(str(exc)) from exc
+    art = load_artifact_file(args.artifact)
     with progress(total=args.calibrations, desc='calibrations', unit='calibration',
                   disable=quiet) as bar:
         cal = calibration_coverage(

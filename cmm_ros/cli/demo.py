@@ -32,7 +32,6 @@ from ..core.model.errormodel import K95_3D
 from ._common import (
     CliError,
     add_command,
-    add_simulation_arguments,
     config_from_args,
     emit,
     to_jsonable,
@@ -40,11 +39,11 @@ from ._common import (
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub, 'demo', _demo, json_help='machine-readable summary, SI units',
-        help='session, ball-plate calibration session, calibrate, verification '
-                     'session on the same virtual machine; before/after table (make demo)')
-    add_simulation_arguments(p, seed='virtual machine and noise seed (default 0)', artifact='')
+    p = add_command(sub, 'demo', _demo, json_help='machine-readable summary, SI units',
+                    simulation={'seed': 'virtual machine and noise seed (default 0)',
+                                'artifact': ''},
+                    help='session, ball-plate calibration session, calibrate, verification '
+                         'session on the same virtual machine; before/after table (make demo)')
     p.add_argument('--out', type=Path, default=Path('out/demo'), metavar='DIR',
                    help='recordings, calibrated.yaml and plots (default out/demo)')
     p.add_argument('--overwrite', action='store_true',
@@ -205,16 +204,13 @@ def _demo(args: argparse.Namespace) -> int:
     """The main job with the loop closed: see the module docstring. Default configuration: the live
     stack (config/cmm.yaml semantics).
     """
-    from ..core.calibration.artifact import ArtifactError, load_artifact
     from ..core.calibration.fit import virtual_machine
     from ..session import default_plan, plot_session, run_session, summary_text
+    from .calibrate import load_artifact_file
 
     _check_args(args)
     cfg = config_from_args(args, live=True)
-    try:
-        art = load_artifact(args.artifact)
-    except ArtifactError as exc:
-        raise CliError(str(exc)) from exc
+    art = load_artifact_file(args.artifact)
     out = args.out
     _prepare_out(out, args.overwrite)
     log = (lambda s: None) if args.json else print

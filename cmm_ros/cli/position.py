@@ -24,29 +24,21 @@ from ..core.calibration.acceptance import (
     PositionTestResult,
     run_position_test,
 )
-from ..core.calibration.artifact import ArtifactError, load_artifact, standard_plate_poses
 from ..core.calibration.e0 import LengthTestResult, run_length_test
-from ..core.calibration.fit import (
-    STREAM_ACCEPTANCE,
-    STREAM_PROBING,
-    CalibrationError,
-    identify,
-    simulate_probing,
-    virtual_machine,
-    virtual_setup,
-)
+from ..core.calibration.fit import STREAM_ACCEPTANCE, CalibrationError, identify, virtual_machine
 from ..core.model.config import CmmConfig, ConfigError
 from ..core.model.config_file import load_config
 from ..core.model.geometry import Geometry
 from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit, table
+from .calibrate import load_artifact_file, simulated_probing
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = add_command(
-        sub, 'position-test', _run, plot='sorted |e| against MPE and the undecided zone',
-        help='virtual position test over the envelope before/after calibration, ISO 14253-1 '
-             'decision rules')
-    add_simulation_arguments(p, seed='virtual machine seed (as cmm calibrate)')
+    p = add_command(sub, 'position-test', _run,
+                    plot='sorted |e| against MPE and the undecided zone',
+                    simulation={'seed': 'virtual machine seed (as cmm calibrate)'},
+                    help='virtual position test over the envelope before/after calibration, '
+                         'ISO 14253-1 decision rules')
     p.add_argument('--calibrated', type=Path, metavar='FILE.yaml',
                    help='calibrated parameters file to judge (default: calibrate in-process)')
     p.add_argument('--no-calibration', action='store_true',
@@ -73,17 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _calibrate_in_process(cfg: CmmConfig, true: Geometry, args: argparse.Namespace
                           ) -> Geometry:
     """``cmm calibrate --simulate --seed S``'s calibration (same streams), its geometry."""
-    try:
-        art = load_artifact(args.artifact)
-    except ArtifactError as exc:
-        raise CliError(str(exc)) from exc
-    poses, centres = virtual_setup(art, standard_plate_poses(), args.seed)
-    data = simulate_probing(art, true, poses, np.random.default_rng([args.seed, STREAM_PROBING]),
-                            true_centres=centres, samples=max(args.samples, 2),
-                            noise_sigma=args.noise,
-                            source=f'simulate seed={args.seed} (pure simulator)')
-    from ..core.calibration.misfit import dwell_sigma_floor  # as cmm calibrate --simulate
-    data = dwell_sigma_floor(data, args.noise, max(args.samples, 2))
+    art = load_artifact_file(args.artifact)
+    data = simulated_probing(art, true, args.seed, samples=max(args.samples, 2),
+                             noise_sigma=args.noise)
     try:
         # the same fit as cmm calibrate: MAP with the tolerance prior
         return identify(data, art, cfg.geometry, prior=cfg.parameter_covariance).geometry
