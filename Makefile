@@ -11,6 +11,9 @@ export ROS_DOMAIN_ID ?= 77
 # `make demo CMM_ROS_NETWORK=multi-host` lifts it (docs/security.md)
 export CMM_ROS_NETWORK ?= loopback
 export MPLBACKEND := Agg
+# one BLAS thread: the stack's matrices are small, and OpenBLAS's threads on a busy 2-core
+# machine spin on each other (a calibration's SVDs 2-13x slower; docs/performance.md)
+export OPENBLAS_NUM_THREADS ?= 1
 export PYTHONDONTWRITEBYTECODE := 1
 
 PYTHON ?= $(shell command -v python3.11 || command -v python3)

@@ -17,6 +17,10 @@ import pytest
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(60 + os.getpid() % 40))
 os.environ.setdefault('MPLBACKEND', 'Agg')
+# One BLAS thread: the fits' small SVDs ran 2 to 13 times slower with OpenBLAS's default
+# threads on this 2-core machine whenever another process was busy (threads that wait
+# for a descheduled peer spin); set before numpy is imported (docs/performance.md)
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 # loopback-only DDS sockets for the in-process tests too (the executables do it themselves)
 from cmm_ros.nodes.network import apply_network_profile  # noqa: E402
 

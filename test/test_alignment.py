@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -93,7 +94,7 @@ def test_321_recovers_the_block_pose_exactly() -> None:
     assert np.abs(got.origin - true.origin).max() < EXACT
 
 
-@settings(max_examples=30, deadline=None, derandomize=True)
+@settings(max_examples=examples(30), deadline=None, derandomize=True)
 @given(st.integers(min_value=0, max_value=2**32 - 1))
 def test_321_any_pose_and_noisy_probing(seed: int) -> None:
     rng = np.random.default_rng(seed)

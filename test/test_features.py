@@ -26,6 +26,7 @@ from _shared_fit_data import (
     unit_rows,
     up_to_sign,
 )
+from conftest import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -40,7 +41,7 @@ from cmm_ros.core.measure.features import (
     fit_sphere,
 )
 
-SETTINGS = settings(max_examples=25, deadline=None, derandomize=True)
+SETTINGS = settings(max_examples=examples(25), deadline=None, derandomize=True)
 seeds = st.integers(min_value=0, max_value=2**32 - 1)
 
 
@@ -479,7 +480,7 @@ finite = st.floats(min_value=-1e9, max_value=1e9, allow_nan=False, width=64)
 anyfloat = st.floats(allow_nan=True, allow_infinity=True, width=64)
 
 
-@settings(max_examples=150, deadline=None, derandomize=True)
+@settings(max_examples=examples(150), deadline=None, derandomize=True)
 @given(st.integers(min_value=1, max_value=9).flatmap(
     lambda n: st.tuples(st.lists(st.one_of(finite, anyfloat), min_size=3 * n,
                                  max_size=3 * n),

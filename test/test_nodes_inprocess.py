@@ -247,11 +247,12 @@ def test_kinematics_wait_for_subscribers_times_out_with_a_warning(ros_context,
     assert 'started without' in message and values['started_without_subscribers'] is True
 
 
-def test_kinematics_says_when_its_leg_stream_is_unmatched_or_silent(ros_context,
-                                                                    harness) -> None:
+def test_kinematics_says_when_its_leg_stream_is_unmatched_or_silent(ros_context, harness,
+                                                                    monkeypatch) -> None:
     """A measuring node with no joint_states writer, or a matched one that sends nothing
     (what a restarted node fed by nobody looks like), is a WARN naming it; input clears it."""
     import cmm_ros.nodes.kinematics_node as kn
+    monkeypatch.setattr(kn, 'INPUT_SILENT_S', 0.3)  # the 2 s of the node, shortened
     node = KinematicsNode(context=ros_context)
     h = harness(node)
     assert node.state == 'measuring'

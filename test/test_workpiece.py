@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import CONFIG, REPO
+from conftest import CONFIG, REPO, examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -232,7 +232,7 @@ def test_formed_contact_is_close_to_the_exact_euclidean_distance() -> None:
     assert worst <= R_TIP * slope ** 2 / 2 + 1e-12, worst
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 @given(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6),
        st.integers(0, len(FORMED) + len(EXACT) - 1))
 def test_property_touch_of_random_rays(v: list[float], which: int) -> None:
@@ -400,7 +400,7 @@ def test_shipped_workpiece_probe_points_are_reachable(path: object) -> None:
         assert (wp.distance(pts + nrm * (r + probe.approach_distance)) > r).all(), feature.name
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3),
        st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3))
 def test_property_touch_on_the_shipped_test_part(u: list[float], v: list[float]) -> None:
