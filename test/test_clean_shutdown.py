@@ -52,7 +52,13 @@ def test_signal_while_the_executable_imports_is_one_line(tmp_path, sig) -> None:
     import sys
 
     from _faults import ros_env
+    # the dispositions of a console script started from a terminal, whatever this test
+    # process inherited: a shell without job control starts a background job (`make test &`)
+    # with SIGINT ignored, which the child would inherit, and an executable that inherits
+    # an ignored SIGINT keeps ignoring it (runner._guard_startup), as it should
     code = ('import os, signal, sys\n'
+            'signal.signal(signal.SIGINT, signal.default_int_handler)\n'
+            'signal.signal(signal.SIGTERM, signal.SIG_DFL)\n'
             "sys.argv[0] = 'session_recorder'\n"
             'import cmm_ros.nodes\n'
             f'os.kill(os.getpid(), {int(sig)})\n'
