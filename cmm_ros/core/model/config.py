@@ -45,8 +45,8 @@ from typing import Any, Literal
 
 import numpy as np
 import yaml
-from numpy.typing import NDArray
 
+from ..arrays import FloatArray
 from ._kernels import _machine_form
 from .geometry import PRESETS, Geometry, GeometryError, preset, refuse_unknown_keys
 from .layout import GROUPS, LEGS, N_LEGS, N_PARAMS, PARAMETER_NAMES, leg_block_indices
@@ -56,8 +56,6 @@ __all__ = ['CmmConfig', 'ConfigError', 'Tolerances', 'ParameterCovariance',
            'as_parameter_covariance', 'total_parameter_covariance', 'config_from_parameters',
            'parse_covariance', 'parse_parameter_covariance', 'COVARIANCE_FLOOR',
            'covariance_ratio', 'check_plausible']
-
-FloatArray = NDArray[np.float64]
 
 #: Smallest accepted ratio of a full parameter covariance to what the tolerances allow,
 #: in standard deviations along its most improved kinematic direction
@@ -403,7 +401,7 @@ class CmmConfig:
     tolerances: Tolerances = field(default_factory=Tolerances)
     convention: Convention = 'normal'
     coverage_factor: float = 3.0
-    covariance: NDArray[np.float64] | None = field(default=None, compare=False)
+    covariance: FloatArray | None = field(default=None, compare=False)
     lambda_p: ParameterCovariance = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -423,14 +421,14 @@ class CmmConfig:
         object.__setattr__(self, 'lambda_p', lam)
 
     @property
-    def sigma(self) -> NDArray[np.float64]:
+    def sigma(self) -> FloatArray:
         """(15,) parameter standard uncertainties (m, rad)."""
         if self.covariance is not None:
             return self.lambda_p.sigma
         return self.tolerances.sigma(self.convention, self.coverage_factor)
 
     @property
-    def parameter_covariance(self) -> NDArray[np.float64]:
+    def parameter_covariance(self) -> FloatArray:
         """(15, 15) parameter covariance as a new dense array: ``tolerance.covariance``
         if given, else the diagonal one of the tolerances and the convention (kernels take
         :attr:`lambda_p`, which keeps a diagonal one diagonal)."""
@@ -478,7 +476,7 @@ class CmmConfig:
                          None if self.covariance is None else self.lambda_p)  # type: ignore[arg-type]
 
 
-def parse_covariance(value: Any) -> NDArray[np.float64]:
+def parse_covariance(value: Any) -> FloatArray:
     """Validate ``tolerance.covariance``: 225 values (row-major) or a (15, 15) matrix.
 
     Finite, symmetric (relative 1e-9), positive semi-definite, non-negative variances.
