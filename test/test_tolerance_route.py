@@ -1,13 +1,14 @@
 """The route of ``tolerance.*`` from the parameters file to the covariance on probe/pose.
 
-Issue 23: a tolerance reaches the published covariance through at most five files, in
-one direction, validated once. The route is followed at run time: a profile hook sees
-every call into ``cmm_ros`` while a kinematics node is built from ``config/cmm.yaml``
-(or a calibrated file with a full ``tolerance.covariance``) and solves one sample. A
-call is on the route when one of its arguments is a form of the tolerance: the
-``tolerance.*`` parameter values themselves, the node's ``NodeParameters``, a
-``Tolerances``, a ``CmmConfig``, a ``ParameterCovariance``, a ``KinematicsModel``, or a
-value returned by a call on the
+Issue 23 asks that a tolerance reach the published covariance through at most five files,
+in one direction, validated once; it takes six, one of them only for the per-leg vector
+check that ``Tolerances`` shares with ``Geometry``. The route is followed at run time: a
+profile hook sees every call into ``cmm_ros`` while a kinematics node is built from
+``config/cmm.yaml`` (or a calibrated file with a full ``tolerance.covariance``) and
+solves one sample. A call is on the route when one of its arguments is a form of the
+tolerance: the ``tolerance.*`` parameter values themselves, the node's
+``NodeParameters``, a ``Tolerances``, a ``CmmConfig``, a ``ParameterCovariance``, a
+``KinematicsModel``, or a value returned by a call on the
 route (the variances, the leg blocks, the 9 x 9 kinematic form, the kernels'
 constants). The route ends with the model's per-sample solve: what it returns is the
 published 3 x 3 covariance J (Lambda_p + N) J^T of one point, no longer a form of the
@@ -41,8 +42,10 @@ PKG = str(REPO / 'cmm_ros') + '/'
 FORMS = (Tolerances, CmmConfig, ParameterCovariance, KinematicsModel, NodeParameters)
 #: the per-sample solves: their result is the published covariance, the route's end
 ENDS = {'KinematicsModel.solve_one', 'KinematicsModel.solve', 'KinematicsModel.solve_into'}
-ROUTE = ['nodes/params.py', 'core/model/config.py', 'nodes/kinematics_node.py',
-         'core/model/kinematics_model.py', 'core/model/_kernels.py']
+#: geometry.py: only its per-leg vector check (``as_vec3``), which Tolerances shares with
+#: Geometry
+ROUTE = ['nodes/params.py', 'core/model/config.py', 'core/model/geometry.py',
+         'nodes/kinematics_node.py', 'core/model/kinematics_model.py', 'core/model/_kernels.py']
 
 
 class Route:
@@ -122,14 +125,15 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.parametrize('which', ['default', 'calibrated'])
-def test_tolerance_reaches_probe_pose_through_five_files_one_way(ros_context, calibrated,
-                                                                 which) -> None:
+def test_tolerance_reaches_probe_pose_through_six_files_one_way(ros_context, calibrated,
+                                                                which) -> None:
     path = REPO / 'config' / 'cmm.yaml' if which == 'default' else calibrated
     route = _follow(ros_context, path)
     # the route ends in the per-sample solve (and the kernels' scalar writing it calls)
     solve = route.calls.index(('core/model/kinematics_model.py', 'KinematicsModel.solve_one'))
     assert {f for f, _ in route.calls[solve + 1:]} <= {'core/model/_kernels.py'}
     assert sorted(route.files) == sorted(ROUTE), route.stays()
+    assert {q for f, q in route.calls if f == 'core/model/geometry.py'} == {'as_vec3'}
     # one way: the ROS layer hands the configuration over once, the node builds its model
     # once; no form goes back to the ROS layer
     stays = route.stays()

@@ -48,7 +48,7 @@ import yaml
 
 from ..arrays import FloatArray
 from ._kernels import _machine_form
-from .geometry import PRESETS, Geometry, GeometryError, preset, refuse_unknown_keys
+from .geometry import PRESETS, Geometry, GeometryError, as_vec3, preset, refuse_unknown_keys
 from .layout import GROUPS, LEGS, N_LEGS, N_PARAMS, PARAMETER_NAMES, leg_block_indices
 from .noise import reading_noise_variances
 
@@ -102,17 +102,11 @@ class Tolerances:
 
     def __post_init__(self) -> None:
         for key in (g.key for g in GROUPS):
-            name, value = f'tolerance.{key}', getattr(self, key)
-            try:
-                arr = np.broadcast_to(np.asarray(value, dtype=float), (3,))
-            except (TypeError, ValueError):
-                raise GeometryError(f'{name} must be 3 numbers (one per leg, >= 0), got '
-                                    f'{value!r}') from None
-            for i, v in enumerate(arr.tolist()):
-                if not (math.isfinite(v) and v >= 0.0):
-                    rule = 'be >= 0' if math.isfinite(v) else 'be finite'
-                    raise GeometryError(f'{name}[{i}] must {rule}, got {v!r}')
-            object.__setattr__(self, key, (float(arr[0]), float(arr[1]), float(arr[2])))
+            vals = as_vec3(f'tolerance.{key}', getattr(self, key))
+            for i, v in enumerate(vals):
+                if v < 0.0:
+                    raise GeometryError(f'tolerance.{key}[{i}] must be >= 0, got {v!r}')
+            object.__setattr__(self, key, vals)
 
     @property
     def eps(self) -> FloatArray:
