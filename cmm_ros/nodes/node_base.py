@@ -97,7 +97,8 @@ class GuardedNode(Node):
             try:
                 init(self, *args, **kw)
             except BaseException:
-                if getattr(self, 'handle', None) is not None:
+                # once, by the outermost constructor (a base's own wrapper lets it pass)
+                if type(self).__init__ is construct and getattr(self, 'handle', None) is not None:
                     Node.destroy_node(self)  # the base's only: the subclass is half-built
                 raise
 
