@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..core.arrays import FloatArray, Int64Array
 from ..wire import CMM_FRAME
 from .reader import BagReadError, iter_messages
 
@@ -33,7 +34,6 @@ __all__ = ['ProbeCloudError', 'CloudField', 'Cloud', 'decode_cloud', 'encode_clo
            'ProbeTriggers', 'read_probe_requests', 'read_probe_triggers', 'REQUEST_TOPIC',
            'TRIGGER_TOPIC']
 
-FloatArray = NDArray[np.float64]
 REQUEST_TOPIC, TRIGGER_TOPIC = '/probe/request', '/probe/trigger'
 CLOUD_TYPE = 'sensor_msgs/msg/PointCloud2'
 
@@ -251,12 +251,12 @@ class ProbeTriggers:
     outcome : (N,) int64 array
     """
 
-    stamps: NDArray[np.int64]
+    stamps: Int64Array
     legs: FloatArray
     directions: FloatArray
-    index: NDArray[np.int64]
-    request_ns: NDArray[np.int64]
-    outcome: NDArray[np.int64]
+    index: Int64Array
+    request_ns: Int64Array
+    outcome: Int64Array
 
     def __len__(self) -> int:
         return int(self.stamps.shape[0])

@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 from mcap.records import Channel, Message, Schema
-from numpy.typing import NDArray
 
+from ..core.arrays import FloatArray, Int64Array
 from ..wire import LEG_NAMES, cdr
 from .info import BagInfo, TopicInfo, bag_info
 from .scan import (
@@ -57,8 +57,6 @@ __all__ = ['Limits', 'DEFAULT_LIMITS', 'BagReadError', 'TopicInfo', 'BagInfo', '
            'ProbePoses', 'bag_info', 'iter_messages', 'read_joint_states', 'read_probe_points',
            'read_probe_poses', 'LEG_NAMES']
 
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -198,7 +196,7 @@ def iter_messages(path: str | os.PathLike[str], topics: Sequence[str] | str | No
 class _Rows:
     """``len()`` of a recorded topic: its number of messages (rows of ``stamp_ns``)."""
 
-    stamp_ns: IntArray
+    stamp_ns: Int64Array
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
@@ -218,9 +216,9 @@ class JointStates(_Rows):
     names : tuple of str
     """
 
-    stamp_ns: IntArray
-    log_time_ns: IntArray
-    publish_time_ns: IntArray
+    stamp_ns: Int64Array
+    log_time_ns: Int64Array
+    publish_time_ns: Int64Array
     position: FloatArray
     velocity: FloatArray
     names: tuple[str, ...]
@@ -230,8 +228,8 @@ class JointStates(_Rows):
 class ProbePoints(_Rows):
     """Recorded probe points: ``stamp_ns`` (N,), ``log_time_ns`` (N,), ``point`` (N, 3) m."""
 
-    stamp_ns: IntArray
-    log_time_ns: IntArray
+    stamp_ns: Int64Array
+    log_time_ns: Int64Array
     point: FloatArray
     frame_ids: list[str]
 
@@ -241,8 +239,8 @@ class ProbePoses(_Rows):
     """Recorded poses: ``position`` (N, 3) m, ``orientation`` (N, 4) xyzw,
     ``covariance`` (N, 6, 6) (m^2 in the top-left block)."""
 
-    stamp_ns: IntArray
-    log_time_ns: IntArray
+    stamp_ns: Int64Array
+    log_time_ns: Int64Array
     position: FloatArray
     orientation: FloatArray
     covariance: FloatArray
@@ -251,7 +249,7 @@ class ProbePoses(_Rows):
 
 def _collect(path: str | os.PathLike[str], topic: str, expected_type: str, recover: bool,
              limits: Limits = DEFAULT_LIMITS, skipped: list[str] | None = None
-             ) -> tuple[list[bytes], IntArray, IntArray]:
+             ) -> tuple[list[bytes], Int64Array, Int64Array]:
     datas: list[bytes] = []
     logs: list[int] = []
     pubs: list[int] = []

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..core.arrays import BoolArray, FloatArray, Int64Array, IntArray
 from ..core.model.config import CmmConfig, ConfigError, config_from_parameters
 from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, KinematicsModel, jacobian
 from ..core.model.geometry import PARAMETER_NAMES, Geometry
@@ -50,8 +51,6 @@ MEMORY_BOUND_TEXT = ('one decoded batch of 20 000 messages per topic, the chunks
                      "writer's open chunk: under 300 MB peak RSS with the Python runtime "
                      '(155-246 MB measured from 1e4 to 6.2e6 samples), whatever the bag size')
 
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
 
 
 @dataclass
@@ -69,11 +68,11 @@ class Reprocessed:
         (non_finite, out_of_range, inconsistent, singular: the node's refusal reasons)
     """
 
-    stamp_ns: IntArray
+    stamp_ns: Int64Array
     legs: FloatArray
     point: FloatArray
     covariance: FloatArray
-    valid: NDArray[np.bool_]
+    valid: BoolArray
     status: NDArray[np.int8]
 
 
@@ -127,7 +126,7 @@ class Difference:
     mean_xyz_m: FloatArray
     max_abs_xyz_m: FloatArray
     delta: FloatArray = field(repr=False)
-    index_recomputed: NDArray[np.intp] = field(repr=False)
+    index_recomputed: IntArray = field(repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {'n_matched': self.n_matched, 'n_recomputed_only': self.n_recomputed_only,
@@ -303,9 +302,9 @@ class _DiffAcc:
         self.dmax = self.dsum2 = 0.0
         self.dsum = np.zeros(3)
         self.amax = np.zeros(3)
-        self.parts: list[tuple[IntArray, NDArray[np.intp], FloatArray]] = []
+        self.parts: list[tuple[Int64Array, IntArray, FloatArray]] = []
 
-    def add(self, stamps: IntArray, index: NDArray[np.intp], delta: FloatArray) -> None:
+    def add(self, stamps: Int64Array, index: IntArray, delta: FloatArray) -> None:
         if delta.shape[0] == 0:
             return
         dist = np.linalg.norm(delta, axis=1)

@@ -31,6 +31,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Schema
 from numpy.typing import NDArray
 
+from ..core.arrays import BoolArray, FloatArray, Int64Array
 from ..wire import LEG_NAMES, cdr
 from .reader import JointStates, ProbePoints, ProbePoses, _decode, iter_messages
 from .scan import (
@@ -418,9 +419,9 @@ class StampMatcher:
             self._rows[side] = {k: v[~drop] for k, v in rows.items()}
 
 
-def iter_windows(batches: Iterator[tuple[NDArray[Any], NDArray[np.float64]]],
+def iter_windows(batches: Iterator[tuple[NDArray[Any], FloatArray]],
                  windows: Any, *, horizon: float = MATCH_HORIZON_NS, end: str = 'closed'
-                 ) -> Iterator[tuple[int, NDArray[Any], NDArray[np.float64]]]:
+                 ) -> Iterator[tuple[int, NDArray[Any], FloatArray]]:
     """The samples of each window, handed out once the stream has passed it.
 
     Parameters
@@ -447,13 +448,13 @@ def iter_windows(batches: Iterator[tuple[NDArray[Any], NDArray[np.float64]]],
     w = np.asarray(windows).reshape(-1, 2)
     lo, hi = w[:, 0], w[:, 1]
     order = np.argsort(hi, kind='stable')            # completion order
-    held: dict[int, list[tuple[NDArray[Any], NDArray[np.float64]]]] = {}
+    held: dict[int, list[tuple[NDArray[Any], FloatArray]]] = {}
     done = np.zeros(w.shape[0], dtype=bool)
     nxt = 0                                           # next window (in `order`) to complete
     by_lo = np.argsort(lo, kind='stable')
     lo_sorted = lo[by_lo]
 
-    def emit(k: int) -> tuple[int, NDArray[Any], NDArray[np.float64]]:
+    def emit(k: int) -> tuple[int, NDArray[Any], FloatArray]:
         parts = held.pop(k, [])
         done[k] = True
         if not parts:
@@ -486,7 +487,7 @@ def iter_windows(batches: Iterator[tuple[NDArray[Any], NDArray[np.float64]]],
 
 def _joint_stream(path: Any, topic: str, clock: str, recover: bool, limits: Limits,
                   on_messages: Callable[[int], Any] | None, counter: list[int]
-                  ) -> Iterator[tuple[NDArray[Any], NDArray[np.float64]]]:
+                  ) -> Iterator[tuple[NDArray[Any], FloatArray]]:
     for _, b in iter_batches(path, {topic: 'joint_states'}, recover=recover, limits=limits,
                              on_messages=on_messages):
         assert isinstance(b, JointStates)
@@ -499,8 +500,8 @@ def window_means_from_bag(path: str | os.PathLike[str], windows_ns: Any, *,
                           topic: str = '/joint_states', min_samples: int = 10,
                           recover: bool = False, limits: Limits = DEFAULT_LIMITS,
                           on_messages: Callable[[int], Any] | None = None
-                          ) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                     NDArray[np.int64], int]:
+                          ) -> tuple[FloatArray, FloatArray,
+                                     Int64Array, int]:
     """:func:`cmm_ros.core.calibration.fit.window_means` of a bag's readings, streamed.
 
     The same figures as reading the whole topic and calling ``window_means`` (each
@@ -532,8 +533,8 @@ def dwell_means_from_bag(path: str | os.PathLike[str], target_log_ns: Any, *,
                          topic: str = '/joint_states', recover: bool = False,
                          limits: Limits = DEFAULT_LIMITS,
                          on_messages: Callable[[int], Any] | None = None, **kwargs: Any
-                         ) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                    NDArray[np.bool_], int]:
+                         ) -> tuple[FloatArray, FloatArray,
+                                    BoolArray, int]:
     """:func:`cmm_ros.core.calibration.fit.dwell_means` on receive times, streamed.
 
     Windows run from each target's receive time to the next one's (in seconds, as the

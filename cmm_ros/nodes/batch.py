@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from sensor_msgs.msg import PointCloud2, PointField
 
+from ..core.arrays import BoolArray, FloatArray, Int64Array
 from ..wire.cdr import CdrError, Cloud, CloudEncoder, parse_point_cloud2
 from .messages import ns_to_stamp, stamp_to_ns
 
@@ -38,7 +39,6 @@ LEG_FIELDS: tuple[str, ...] = ('t', 'l1', 'l2', 'l3', 'valid')
 PROBE_FIELDS: tuple[str, ...] = ('t', 'x', 'y', 'z', 'cxx', 'cxy', 'cxz', 'cyy', 'cyz',
                                  'czz', 'status')
 
-FloatArray = NDArray[np.float64]
 _LITTLE = sys.byteorder == 'little'
 
 
@@ -185,12 +185,12 @@ def _select(view: FloatArray, offsets: list[int]) -> FloatArray:
     return view[:, offsets]
 
 
-def block_times_ns(stamp_ns: int, t: FloatArray) -> NDArray[np.int64]:
+def block_times_ns(stamp_ns: int, t: FloatArray) -> Int64Array:
     """Absolute sample times (int ns) from the header stamp and the ``t`` column (s)."""
     return stamp_ns + np.rint(np.asarray(t) * 1e9).astype(np.int64)
 
 
-def pack_legs(stamps_ns: NDArray[np.int64], legs: FloatArray, valid: NDArray[np.bool_],
+def pack_legs(stamps_ns: Int64Array, legs: FloatArray, valid: BoolArray,
               frame_id: str = '') -> PointCloud2:
     """``joint_states_block`` message of N leg samples.
 
@@ -206,7 +206,7 @@ def pack_legs(stamps_ns: NDArray[np.int64], legs: FloatArray, valid: NDArray[np.
     return block_message(_fill_legs(block, stamps_ns, legs, valid), frame_id, LEG_FIELDS, data)
 
 
-def pack_legs_cdr(stamps_ns: NDArray[np.int64], legs: FloatArray, valid: NDArray[np.bool_],
+def pack_legs_cdr(stamps_ns: Int64Array, legs: FloatArray, valid: BoolArray,
                   frame_id: str = '') -> bytes:
     """:func:`pack_legs`, serialized (CDR): written once, straight into the message bytes
     that ``Publisher.publish`` sends as they are (no message object, no conversion)."""
@@ -224,8 +224,8 @@ def pack_legs_cdr(stamps_ns: NDArray[np.int64], legs: FloatArray, valid: NDArray
 _LEG_ENCODERS = threading.local()
 
 
-def _fill_legs(block: FloatArray, stamps_ns: NDArray[np.int64], legs: FloatArray,
-               valid: NDArray[np.bool_]) -> int:
+def _fill_legs(block: FloatArray, stamps_ns: Int64Array, legs: FloatArray,
+               valid: BoolArray) -> int:
     """Write N leg samples into the (N, 5) view ``block``; returns the header stamp (ns)."""
     t0 = int(stamps_ns[0]) if len(stamps_ns) else 0
     np.multiply(np.subtract(stamps_ns, t0), 1e-9, out=block[:, 0])
@@ -234,7 +234,7 @@ def _fill_legs(block: FloatArray, stamps_ns: NDArray[np.int64], legs: FloatArray
     return t0
 
 
-def unpack_legs(msg: PointCloud2) -> tuple[NDArray[np.int64], FloatArray, FloatArray]:
+def unpack_legs(msg: PointCloud2) -> tuple[Int64Array, FloatArray, FloatArray]:
     """(stamps (N,) int ns, legs (N, 3) m, valid (N,) 0/1) of a ``joint_states_block``."""
     t0, view = unpack_block(msg, LEG_FIELDS)
     return block_times_ns(t0, view[:, 0]), view[:, 1:4], view[:, 4]
@@ -266,7 +266,7 @@ def pack_probe(stamp_ns: int, t: FloatArray, points: FloatArray, cov: FloatArray
     return block_message(stamp_ns, frame_id, PROBE_FIELDS, data)
 
 
-def unpack_probe(msg: PointCloud2) -> tuple[NDArray[np.int64], FloatArray, FloatArray,
+def unpack_probe(msg: PointCloud2) -> tuple[Int64Array, FloatArray, FloatArray,
                                              NDArray[np.int8]]:
     """(stamps (N,) ns, points (N, 3) m, covariances (N, 3, 3) m^2, status (N,))."""
     t0, view = unpack_block(msg, PROBE_FIELDS)

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
-from numpy.typing import NDArray
 from sensor_msgs.msg import JointState
 
+from ..core.arrays import FloatArray
 from ..wire import (
     CMM_FRAME,
     LEG_NAMES,
@@ -96,7 +96,7 @@ def _ordered_positions(msg: JointState) -> tuple[tuple[int, int, int], Any]:
     return order, pos
 
 
-def legs_from_joint_state(msg: JointState) -> tuple[NDArray[np.float64], int]:
+def legs_from_joint_state(msg: JointState) -> tuple[FloatArray, int]:
     """Leg readings (3,) m in leg_1..3 order and the stamp (ns) of a JointState.
 
     Raises
@@ -175,13 +175,13 @@ def point_stamped(stamp: Time, frame_id: str, xyz: Any) -> PointStamped:
     return msg
 
 
-def point_from_msg(msg: PointStamped) -> NDArray[np.float64]:
+def point_from_msg(msg: PointStamped) -> FloatArray:
     """(3,) point of a PointStamped, m."""
     return np.array([msg.point.x, msg.point.y, msg.point.z], dtype=float)
 
 
 def pose_with_covariance(stamp: Time, frame_id: str, xyz: Any,
-                         cov: NDArray[np.float64]) -> PoseWithCovarianceStamped:
+                         cov: FloatArray) -> PoseWithCovarianceStamped:
     """PoseWithCovarianceStamped: position, identity orientation, 6x6 row-major covariance.
 
     Parameters
@@ -199,7 +199,7 @@ def pose_with_covariance(stamp: Time, frame_id: str, xyz: Any,
     return msg
 
 
-def covariance_from_pose(msg: PoseWithCovarianceStamped) -> NDArray[np.float64]:
+def covariance_from_pose(msg: PoseWithCovarianceStamped) -> FloatArray:
     """(3, 3) position covariance (m^2) from the 6x6 row-major block."""
     return position_covariance(msg.pose.covariance)
 

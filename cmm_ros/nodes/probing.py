@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from sensor_msgs.msg import PointCloud2, PointField
 
+from ..core.arrays import FloatArray
 from ..core.simulation.probing import OUTCOMES, TriggerEvent, as_request_rows
 from .batch import BlockError, pack_block, unpack_block
 from .messages import CMM_FRAME, ns_to_stamp, stamp_to_ns
@@ -39,7 +40,6 @@ __all__ = ['REQUEST_FIELDS', 'MAX_REQUEST_POINTS', 'TRIGGER_FIELDS', 'TRIGGER_DT
            'ProbeSettings', 'probe_settings', 'check_probe', 'touch_probe', 'request_message',
            'unpack_request', 'trigger_message', 'unpack_trigger', 'normal_quaternion', 'OUTCOMES']
 
-FloatArray = NDArray[np.float64]
 
 REQUEST_FIELDS: tuple[str, ...] = ('x', 'y', 'z', 'normal_x', 'normal_y', 'normal_z')
 #: Most points in one ``probe/request`` (a larger cloud is refused ``invalid`` unread).

@@ -53,10 +53,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from rclpy.node import Node
 
 from ..bag.writer import BagWriteError
+from ..core.arrays import FloatArray
 from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
 from .options import StackOptions
@@ -78,7 +78,6 @@ from .verdicts import VerdictBook, stamp_of_rejection
 __all__ = ['TargetState', 'TRANSITIONS', 'SessionDriver', 'WaitLog', 'run_session',
            'MAX_TRANSIENT', 'MAX_WINDOWS']
 
-FloatArray = NDArray[np.float64]
 
 #: Period of the driver's look at the graph (is a guard there?), s.
 GRAPH_PERIOD = 0.5

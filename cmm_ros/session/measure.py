@@ -32,9 +32,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from rclpy.node import Node
 
+from ..core.arrays import FloatArray
 from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
 from ..core.simulation.probing import OUTCOMES
@@ -47,7 +47,6 @@ __all__ = ['MEASURE_RESULTS_NAME', 'MEASURE_RESULTS_FORMAT', 'PointOutcome',
            'RequestOutcome', 'LiveResult', 'MeasureDriver', 'run_live', 'results_record',
            'parse_results_record', 'live_stack', 'start_position']
 
-FloatArray = NDArray[np.float64]
 
 #: Name and format of the MCAP metadata record of a live measurement.
 MEASURE_RESULTS_NAME = 'cmm_ros.measure_results'

@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..core.arrays import FloatArray
 from ..core.model.config import CmmConfig
 from ..core.model.errormodel import K95_3D
 from ..core.model.geometry import Geometry
@@ -24,7 +24,6 @@ __all__ = ['TargetResult', 'SessionResult', 'summary_text', 'plot_session',
 RESULTS_METADATA_NAME = 'cmm_ros.session_results'
 RESULTS_FORMAT = 'cmm_ros.session_results/1'
 
-FloatArray = NDArray[np.float64]
 
 
 @dataclass

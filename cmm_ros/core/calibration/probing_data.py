@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..arrays import FloatArray, IntArray
+from ..arrays import BoolArray, FloatArray, Int64Array, IntArray
 from ..model.geometry import Geometry
 from ..simulation.simulator import PICOMETRE, measure_legs
 from .artifact import Artifact, Pose
@@ -142,7 +142,7 @@ def _stamped_readings(stamps: Any, legs: Any, dtype: type) -> tuple[NDArray[Any]
 
 
 def dwell_means(stamps: Any, legs: Any, target_stamps: Any, *, settle_tolerance: float = 1e-7,
-                min_samples: int = 10) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+                min_samples: int = 10) -> tuple[FloatArray, FloatArray, BoolArray]:
     """Dwell-averaged readings from a recorded reading stream (the bag adapter's core).
 
     For target ``k`` accepted at ``target_stamps[k]`` the window runs to the next
@@ -202,7 +202,7 @@ def _mean_and_sigma(win: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def window_means(stamps_ns: Any, legs: Any, windows_ns: Any, *, min_samples: int = 10
-                 ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+                 ) -> tuple[FloatArray, FloatArray, Int64Array]:
     """Mean readings over known dwell windows (a recorded session's own windows).
 
     Parameters

@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
 
 from ..arrays import BoolArray, FloatArray
 from .geometry import Geometry
@@ -226,7 +225,7 @@ def _add_radius_angle_into(d: FloatArray, ux: FloatArray, uy: FloatArray, cs: fl
 
 def _diagonal_into(x: FloatArray, y: FloatArray, z: FloatArray, c: _LegConstants,
                    var: FloatArray, acc: FloatArray, scratch: FloatArray,
-                   singular: NDArray[np.bool_]) -> None:
+                   singular: BoolArray) -> None:
     """The one writing of the diagonal-Lambda covariance sum_i d_i w_i w_i^T, in place.
 
     ``d_i = sum_p c_ip^2 var_ip`` over leg i's five parameters (``var`` is (3, 5); the
@@ -366,7 +365,7 @@ def _machine_form(geometry: Geometry, lam: FloatArray) -> FloatArray:
 
 def _full_terms(pts: FloatArray, c: _LegConstants, lam_m: FloatArray
                 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray,
-                           FloatArray, NDArray[np.bool_]]:
+                           FloatArray, BoolArray]:
     """(xx, xy, xz, yy, yz, zz, singular) for a full Lambda through its (9, 9) machine form.
 
     With q_i = (ux_i, uy_i, L_i) the sensitivities of G_i to (a_i, b_i, o_i),
@@ -480,7 +479,7 @@ def _full_one(x: float, y: float, z: float, w: tuple[tuple[float, ...], ...],
 
 # ------------------------------------------------------------------ chunked drivers
 def _covariance(pts: FloatArray, c: _LegConstants, var: FloatArray,
-                lam_m: FloatArray | None) -> tuple[FloatArray, NDArray[np.bool_]]:
+                lam_m: FloatArray | None) -> tuple[FloatArray, BoolArray]:
     """Lambda_F (N, 3, 3) of (N, 3) points and the singular-point mask, chunk by chunk.
 
     :func:`_diagonal_into` (``var`` (3, 5) variances in leg-block order) when ``lam_m``
@@ -525,7 +524,7 @@ class _DiagonalKernel:
         self.okb = np.empty(size, dtype=bool)
 
     def run(self, phys: FloatArray, points_out: FloatArray, cov_out: FloatArray,
-            valid: NDArray[np.bool_], singular: NDArray[np.bool_]) -> None:
+            valid: BoolArray, singular: BoolArray) -> None:
         """Solve (n, 3) physical lengths ``phys`` (n <= size) into the given views."""
         n = phys.shape[0]
         buf = self.buf[:, :n]

@@ -31,8 +31,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import FloatArray
 from ._kernels import _covariance, _LegConstants
 from .config import ParameterCovariance, as_parameter_covariance
 from .geometry import Geometry
@@ -57,7 +57,6 @@ __all__ = [
     'STATUS_NAMES',
 ]
 
-FloatArray = NDArray[np.float64]
 
 #: 95 % coverage factor of a 3-D Gaussian ellipsoid: sqrt(chi2_3^-1(0.95)) (JCGM 102 7.7).
 K95_3D = 2.7954834829151074

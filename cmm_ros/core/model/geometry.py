@@ -1,4 +1,4 @@
-"""Machine geometry, tolerances and named presets (pure numpy, SI units).
+"""Machine geometry, the per-leg value check it shares with the tolerances, and named presets.
 
 The tripod has three legs. Leg ``i`` runs from the frame joint
 ``f_i = (Rf_i cos thf_i, Rf_i sin thf_i, 0)`` to the platform joint
@@ -25,8 +25,8 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import FloatArray
 from .layout import (
     GROUPS,
     LEG_PARAMETER_KINDS,
@@ -53,7 +53,6 @@ __all__ = [
     'LEG_PARAMETER_KINDS',
 ]
 
-FloatArray = NDArray[np.float64]
 
 class GeometryError(ValueError):
     """An invalid geometry or tolerance; the message names the offending value."""

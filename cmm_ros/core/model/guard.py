@@ -31,13 +31,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..arrays import BoolArray, FloatArray
 from .config import CmmConfig
 from .errormodel import K95_3D, output_covariance, principal_sigma
 from .kinematics import physical_lengths
 
 __all__ = ['REASONS', 'GuardLimits', 'GuardDecision', 'GuardEvaluation', 'WorkspaceGuard']
 
-FloatArray = NDArray[np.float64]
 
 #: Machine-readable rejection reasons, in the order the checks run.
 REASONS: tuple[str, ...] = ('invalid', 'wrong_frame', 'outside_frame', 'unreachable',
@@ -123,7 +123,7 @@ class GuardEvaluation:
     sigma: FloatArray
 
     @property
-    def accepted(self) -> NDArray[np.bool_]:
+    def accepted(self) -> BoolArray:
         """(N,) bool."""
         return self.reason < 0
 

@@ -23,9 +23,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
-from ..arrays import BoolArray, FloatArray, as_float_array
+from ..arrays import BoolArray, FloatArray, IntArray, as_float_array
 from ._kernels import _forward_block
 from .geometry import Geometry
 
@@ -55,7 +54,7 @@ class InconsistentLengthsError(KinematicsError):
         Batch indices of the inconsistent samples.
     """
 
-    def __init__(self, message: str, indices: NDArray[np.intp]):
+    def __init__(self, message: str, indices: IntArray):
         super().__init__(message)
         self.indices = indices
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..arrays import FloatArray
+from ..arrays import BoolArray, FloatArray
 from ._kernels import (
     _covariance,
     _diagonal_constants,
@@ -50,7 +50,7 @@ STATUS_NAMES: tuple[str, ...] = ('ok', 'non_finite', 'out_of_range', 'inconsiste
 _OK, _NON_FINITE, _OUT_OF_RANGE, _INCONSISTENT, _SINGULAR = range(5)
 
 
-def _finish(status: NDArray[np.int8], singular: NDArray[np.bool_], points: FloatArray,
+def _finish(status: NDArray[np.int8], singular: BoolArray, points: FloatArray,
             cov: FloatArray) -> None:
     """Mark the singular rows among the ok ones; NaN points and covariances where not ok."""
     ok = status == _OK
@@ -158,7 +158,7 @@ class KinematicsModel:
         return self._machine_cov
 
     # ------------------------------------------------------------------ batch
-    def forward(self, legs: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
+    def forward(self, legs: Any) -> tuple[FloatArray, BoolArray]:
         """Forward kinematics of readings (no validation).
 
         Parameters
@@ -173,7 +173,7 @@ class KinematicsModel:
         """
         return forward_ab(np.asarray(legs, dtype=float) + self.offset, self.a, self.b)
 
-    def covariance(self, points: Any) -> tuple[FloatArray, NDArray[np.bool_]]:
+    def covariance(self, points: Any) -> tuple[FloatArray, BoolArray]:
         """Output covariance of (N, 3) points without raising for singular ones.
 
         Returns
@@ -282,7 +282,7 @@ class KinematicsModel:
         return status
 
     def _screen(self, phys: FloatArray, status: NDArray[np.int8]
-                ) -> tuple[NDArray[np.bool_], FloatArray, bool]:
+                ) -> tuple[BoolArray, FloatArray, bool]:
         """Mark non-finite and out-of-range rows of (n, 3) physical lengths in ``status``.
 
         Returns the mask of the rows that passed, the lengths with the others replaced
@@ -292,7 +292,7 @@ class KinematicsModel:
         finite = np.isfinite(phys).all(axis=1)
         with np.errstate(invalid='ignore'):
             in_range = ((phys >= self.lo) & (phys <= self.hi)).all(axis=1)
-        pre_ok: NDArray[np.bool_] = np.asarray(finite & in_range)
+        pre_ok: BoolArray = np.asarray(finite & in_range)
         if bool(pre_ok.all()):
             return pre_ok, phys, True
         status[~finite] = _NON_FINITE

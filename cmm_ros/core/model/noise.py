@@ -13,13 +13,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import FloatArray
 from .layout import LEGS, N_PARAMS
 
 __all__ = ['NoiseError', 'check_noise', 'reading_noise_variances', 'reading_noise_covariance']
 
-FloatArray = NDArray[np.float64]
 
 
 class NoiseError(ValueError):

@@ -37,8 +37,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import BoolArray, FloatArray
 from .simulator import Samples, VirtualMachine
 
 __all__ = ['OUTCOMES', 'CONTACT', 'SURFACE_NOT_FOUND', 'COLLISION', 'REFUSED',
@@ -46,7 +46,6 @@ __all__ = ['OUTCOMES', 'CONTACT', 'SURFACE_NOT_FOUND', 'COLLISION', 'REFUSED',
            'ProbingRequest', 'TriggerEvent', 'ProbingMachine', 'probing_path_points',
            'as_request_rows']
 
-FloatArray = NDArray[np.float64]
 
 #: ``probe/trigger`` outcome codes (index = code).
 OUTCOMES: tuple[str, ...] = ('contact', 'surface_not_found', 'collision', 'refused')
@@ -93,7 +92,7 @@ class ProbingWorld(Protocol):
         ...
 
     def collides(self, start: FloatArray, end: FloatArray, tip_radius: float
-                 ) -> NDArray[np.bool_]:
+                 ) -> BoolArray:
         """(N,) the ball moving from ``start`` to ``end`` would touch material."""
         ...
 
@@ -106,7 +105,7 @@ class NoWorkpiece:
         return np.full(np.asarray(start).reshape(-1, 3).shape[0], np.nan)
 
     def collides(self, start: FloatArray, end: FloatArray, tip_radius: float
-                 ) -> NDArray[np.bool_]:
+                 ) -> BoolArray:
         return np.zeros(np.asarray(start).reshape(-1, 3).shape[0], dtype=bool)
 
 
@@ -128,7 +127,7 @@ class WorkpieceWorld:
         return np.asarray(res.travel, dtype=float)
 
     def collides(self, start: FloatArray, end: FloatArray, tip_radius: float
-                 ) -> NDArray[np.bool_]:
+                 ) -> BoolArray:
         from ..measure.workpiece import path_collides
         return np.asarray(path_collides(self.workpiece, start, end, tip_radius), dtype=bool)
 
@@ -266,7 +265,7 @@ class ProbingMachine:
 
     def __init__(self, machine: VirtualMachine, probe: ProbeModel, *,
                  world: ProbingWorld | None = None, rng: np.random.Generator,
-                 reachable: Callable[[FloatArray], NDArray[np.bool_]] | None = None,
+                 reachable: Callable[[FloatArray], BoolArray] | None = None,
                  travel_speed: float | None = None, max_queue: int = 100):
         self.machine = machine
         self.probe = probe
@@ -337,7 +336,7 @@ class ProbingMachine:
                 return [up, over, end]
         return None
 
-    def _refuse_all(self, request: ProbingRequest, t: float, collided: NDArray[np.bool_],
+    def _refuse_all(self, request: ProbingRequest, t: float, collided: BoolArray,
                     into: list[TriggerEvent]) -> None:
         dirs = -np.asarray(request.normals, dtype=float)
         for i in range(len(request.points)):

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import BoolArray, FloatArray
 from ..model.geometry import Geometry
 from ..model.kinematics import inverse, physical_lengths
 from ..model.machines import draw_true_geometry
@@ -22,7 +22,6 @@ from ..model.machines import draw_true_geometry
 __all__ = ['draw_true_geometry', 'measure_legs', 'PICOMETRE', 'BeamSettings', 'Samples',
            'move_towards', 'VirtualMachine']
 
-FloatArray = NDArray[np.float64]
 
 #: Quantum of a real interferometer head's output (integer picometres), m.
 PICOMETRE = 1e-12
@@ -103,7 +102,7 @@ class Samples:
     positions: FloatArray
     legs: FloatArray
     velocities: FloatArray
-    beam_ok: NDArray[np.bool_]
+    beam_ok: BoolArray
 
 
 def move_towards(start: Any, target: Any, max_speed: float, elapsed: Any) -> FloatArray:
@@ -254,7 +253,7 @@ class VirtualMachine:
             self._last_time = float(t[-1])
         return Samples(t, pos, legs, rates, ok)
 
-    def _beam(self, t: FloatArray) -> NDArray[np.bool_]:
+    def _beam(self, t: FloatArray) -> BoolArray:
         """(N, 3) beam status at times ``t``; draws new interruptions since the last batch."""
         # interruptions that started in an earlier batch and are still running
         ok = t[:, None] >= self._beam_until[None, :]

@@ -15,10 +15,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.stats import beta
 
-from ..arrays import FloatArray
+from ..arrays import FloatArray, IntArray
 from ..model.errormodel import K95_3D
 from .streaming import running_column_sum
 
@@ -99,12 +98,12 @@ class CoverageResult:
     points: FloatArray
     names: tuple[str, ...]
     n_machines: int
-    n_inside: NDArray[np.intp]
-    n_valid: NDArray[np.intp]
+    n_inside: IntArray
+    n_valid: IntArray
     sum_e2: FloatArray
-    n_e2: NDArray[np.intp]
+    n_e2: IntArray
     sum_s2: FloatArray
-    n_s2: NDArray[np.intp]
+    n_s2: IntArray
     k: float = K95_3D
     level: float = 0.95
     d2: FloatArray | None = None

@@ -33,10 +33,10 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy import stats
 
-from ..arrays import BoolArray, FloatArray
+from ..arrays import BoolArray, FloatArray, Int64Array
 from ..model.config import CmmConfig
 from ..model.errormodel import output_covariance
 from ..model.kinematics import as_points, inverse
@@ -306,7 +306,7 @@ class GridValidation:
     d_high: FloatArray
     delta: FloatArray
     passed: BoolArray
-    trials: NDArray[np.int64]
+    trials: Int64Array
     converged: BoolArray
 
     @property

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import BoolArray, FloatArray
 from ..model.config import CmmConfig
 from ..model.errormodel import validate_parameter_covariance
 from ..model.geometry import GeometryError
@@ -29,7 +29,6 @@ from .streaming import Moments
 __all__ = ['Distribution', 'MonteCarloResult', 'as_generator', 'sample_parameters',
            'propagate', 'run_monte_carlo', 'DEFAULT_TRIALS']
 
-FloatArray = NDArray[np.float64]
 Distribution = Literal['normal', 'uniform']
 
 #: The source's trial count.
@@ -88,7 +87,7 @@ def sample_parameters(nominal: Any, n: int, rng: np.random.Generator, *,
 
 
 def propagate(params: FloatArray, leg_offset: Any = (0.0, 0.0, 0.0)) -> tuple[FloatArray,
-                                                                            NDArray[np.bool_]]:
+                                                                            BoolArray]:
     """Forward kinematics of every trial.
 
     Parameters

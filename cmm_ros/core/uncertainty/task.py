@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
 
+from ..arrays import FloatArray
 from ..model.config import total_parameter_covariance
 from ..model.errormodel import jacobian, random_covariance, validate_parameter_covariance
 from ..model.geometry import Geometry
@@ -69,7 +69,6 @@ __all__ = [
     'draw_parameter_deviations',
 ]
 
-FloatArray = NDArray[np.float64]
 Distribution = Literal['simulator', 'normal', 'uniform']
 
 
