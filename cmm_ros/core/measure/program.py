@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..yaml_io import read_yaml
+from .fit_common import MIN_POINTS
 
 __all__ = [
     'ProgramError',
@@ -90,9 +91,8 @@ class ProgramError(ValueError):
     """A malformed measurement program; the message names the key path."""
 
 
-#: Feature kinds a program can measure, and the fewest points that define each.
-MIN_POINTS: dict[str, int] = {'sphere': 4, 'plane': 3, 'cylinder': 5, 'circle': 3,
-                              'cone': 6, 'line': 2, 'point': 1}
+#: Feature kinds a program can measure: those the fits know (the fewest points that define
+#: each: :data:`~cmm_ros.core.measure.fit_common.MIN_POINTS`).
 FEATURE_KINDS: tuple[str, ...] = tuple(MIN_POINTS)
 
 #: Form characteristics: the range of the fit's residuals (m), with the kinds they apply to.
