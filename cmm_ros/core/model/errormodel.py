@@ -61,8 +61,6 @@ __all__ = [
 #: 95 % coverage factor of a 3-D Gaussian ellipsoid: sqrt(chi2_3^-1(0.95)) (JCGM 102 7.7).
 K95_3D = 2.7954834829151074
 
-_LEG_BLOCKS = np.array([leg_block_indices(i) for i in range(N_LEGS)])  # (3, 5)
-
 
 class SingularConfigurationError(KinematicsError):
     """The leg directions are (nearly) coplanar, e.g. z -> 0: no finite Jacobian."""
@@ -170,9 +168,9 @@ def jacobian(points: Any, geometry: Geometry) -> FloatArray:
     pts, single = as_points(points)
     uinv, coeff, _ = _frames(pts, geometry)
     jac = np.zeros((pts.shape[0], 3, N_PARAMS))
-    for leg in range(3):
+    for leg in range(N_LEGS):
         # column block of leg `leg`: U^-1[:, :, leg] (N,3) outer coeff[:, leg, :] (N,5)
-        jac[:, :, _LEG_BLOCKS[leg]] = uinv[:, :, leg, None] * coeff[:, None, leg, :]
+        jac[:, :, list(leg_block_indices(leg))] = uinv[:, :, leg, None] * coeff[:, None, leg, :]
     return jac[0] if single else jac
 
 
