@@ -37,19 +37,16 @@ from ..core.calibration.fit import (
     MACHINE_PARAMETER_NAMES,
     MAPPING,
     PRIOR_TEXT,
-    STREAM_PROBING,
     STREAM_VALIDATION,
     CalibrationError,
     CalibrationResult,
     ProbingData,
     identify,
     machine_vector,
-    simulate_probing,
     virtual_machine,
     virtual_setup,
 )
 from ..core.calibration.misfit import (
-    dwell_sigma_floor,
     misfit_test,
     recorded_dwell_sigma,
     widen,
@@ -57,7 +54,7 @@ from ..core.calibration.misfit import (
 from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
 from ..core.model.kinematics import KinematicsError, forward
-from ..core.uncertainty.coverage import scaled_artifact_errors
+from ..core.uncertainty.coverage import simulated_probing
 from ._common import (
     ARTIFACTS,
     CliError,
@@ -330,36 +327,6 @@ def load_artifact_file(path: Path) -> Artifact:
         return load_artifact(path)
     except ArtifactError as exc:
         raise CliError(str(exc)) from exc
-
-
-def simulated_probing(art: Artifact, true: Geometry, seed: int, *, samples: int,
-                      noise_sigma: float, error_scale: float | None = None) -> ProbingData:
-    """``cmm calibrate --simulate``'s probing data (``cmm position-test`` calibrates alike).
-
-    Parameters
-    ----------
-    art : Artifact
-        Probed in the 5 placements of the virtual set-up of ``seed``.
-    true : Geometry
-        The virtual machine.
-    seed : int
-        Seed of the set-up and of the noise stream ``[seed, STREAM_PROBING]``.
-    samples : int
-        Readings averaged per probed sphere.
-    noise_sigma : float, m
-        Interferometer noise per reading; the dwell sigmas are floored at it.
-    error_scale : float, optional
-        The artifact's true errors are this many times its certificate's
-        (``--artifact-error-scale``); None: as drawn.
-    """
-    poses, true_centres = virtual_setup(art, standard_plate_poses(), seed)
-    if error_scale is not None:
-        true_centres = scaled_artifact_errors(art, true_centres, error_scale)
-    data = simulate_probing(art, true, poses, np.random.default_rng([seed, STREAM_PROBING]),
-                            true_centres=true_centres, samples=samples,
-                            noise_sigma=noise_sigma,
-                            source=f'simulate seed={seed} (pure simulator)')
-    return dwell_sigma_floor(data, noise_sigma, samples)
 
 
 def _um(x: Any) -> Any:

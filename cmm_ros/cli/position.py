@@ -29,8 +29,9 @@ from ..core.calibration.fit import STREAM_ACCEPTANCE, CalibrationError, identify
 from ..core.model.config import CmmConfig, ConfigError
 from ..core.model.config_file import load_config
 from ..core.model.geometry import Geometry
+from ..core.uncertainty.coverage import simulated_probing
 from ._common import CliError, add_command, add_simulation_arguments, config_from_args, emit, table
-from .calibrate import load_artifact_file, simulated_probing
+from .calibrate import load_artifact_file
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -60,6 +60,7 @@ __all__ = [
     'calibration_coverage',
     'scaled_artifact_errors',
     'SimulatedCalibration',
+    'simulated_probing',
     'simulated_calibration',
     'STREAM_BUILD',
     'ENVELOPE_POINT_NAMES',
@@ -381,6 +382,47 @@ def scaled_artifact_errors(artifact: Any, true_centres: Any, scale: float) -> Fl
     return np.asarray(c0 + scale * (np.asarray(true_centres, dtype=float) - c0))
 
 
+def simulated_probing(artifact: Any, true: Any, seed: int, *, samples: int,
+                      noise_sigma: float, error_scale: float | None = None) -> Any:
+    """The probing data of ``cmm calibrate --simulate --seed S`` (``cmm position-test``
+    and :func:`simulated_calibration` probe alike).
+
+    Parameters
+    ----------
+    artifact : Artifact
+        Probed in the 5 placements of the virtual set-up of ``seed``
+        (:func:`~cmm_ros.core.calibration.artifact.standard_plate_poses`).
+    true : Geometry
+        The virtual machine.
+    seed : int
+        Seed of the set-up and of the noise stream ``[seed, STREAM_PROBING]``.
+    samples : int
+        Readings averaged per probed sphere.
+    noise_sigma : float, m
+        Interferometer noise per reading; the dwell sigmas are floored at
+        ``noise_sigma / sqrt(samples)``
+        (:func:`~cmm_ros.core.calibration.misfit.dwell_sigma_floor`).
+    error_scale : float, optional
+        The artifact's true errors are this many times its certificate's
+        (:func:`scaled_artifact_errors`); None: as drawn.
+
+    Returns
+    -------
+    ProbingData
+    """
+    from ..calibration.artifact import standard_plate_poses
+    from ..calibration.fit import STREAM_PROBING, simulate_probing, virtual_setup
+    from ..calibration.misfit import dwell_sigma_floor
+    poses, centres = virtual_setup(artifact, standard_plate_poses(), seed)
+    if error_scale is not None:
+        centres = scaled_artifact_errors(artifact, centres, error_scale)
+    data = simulate_probing(artifact, true, poses,
+                            np.random.default_rng([int(seed), STREAM_PROBING]),
+                            true_centres=centres, samples=samples, noise_sigma=noise_sigma,
+                            source=f'simulate seed={seed} (pure simulator)')
+    return dwell_sigma_floor(data, noise_sigma, samples)
+
+
 @dataclass(frozen=True)
 class SimulatedCalibration:
     """One seeded simulated calibration (:func:`simulated_calibration`).
@@ -420,15 +462,8 @@ def simulated_calibration(config: Any, artifact: Any, seed: int, *, prior: bool 
     (:func:`~cmm_ros.core.calibration.misfit.misfit_test`, widening the posterior of a fit
     worse than predicted) unless ``misfit=False``.
     """
-    from ..calibration.artifact import standard_plate_poses
-    from ..calibration.fit import (
-        STREAM_PROBING,
-        identify,
-        simulate_probing,
-        virtual_machine,
-        virtual_setup,
-    )
-    from ..calibration.misfit import dwell_sigma_floor, misfit_test, widen
+    from ..calibration.fit import identify, virtual_machine
+    from ..calibration.misfit import misfit_test, widen
     if distribution not in BUILD_DISTRIBUTIONS:
         raise ValueError(f'distribution must be one of {", ".join(BUILD_DISTRIBUTIONS)}, '
                          f'got {distribution!r}')
@@ -438,12 +473,8 @@ def simulated_calibration(config: Any, artifact: Any, seed: int, *, prior: bool 
         dev = draw_deviations(config.tolerances, 1,
                               np.random.default_rng([int(seed), STREAM_BUILD]), distribution)[0]
         true = build_machine(config.geometry, dev)
-    poses, centres = virtual_setup(artifact, standard_plate_poses(), seed)
-    centres = scaled_artifact_errors(artifact, centres, artifact_error_scale)
-    data = simulate_probing(artifact, true, poses,
-                            np.random.default_rng([int(seed), STREAM_PROBING]),
-                            true_centres=centres, samples=samples, noise_sigma=noise_sigma)
-    data = dwell_sigma_floor(data, noise_sigma, samples)
+    data = simulated_probing(artifact, true, seed, samples=samples, noise_sigma=noise_sigma,
+                             error_scale=artifact_error_scale)
     lam = config.parameter_covariance if prior else None
     res = identify(data, artifact, config.geometry, prior=lam)
     test = None
