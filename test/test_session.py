@@ -9,6 +9,7 @@ import pytest
 
 from cmm_ros.core.model.config import CmmConfig
 from cmm_ros.session import Target, default_plan, load_plan, run_session, summary_text
+from cmm_ros.session.states import MIN_FILL
 
 pytest.importorskip('rclpy')
 pytestmark = pytest.mark.ros
@@ -25,8 +26,10 @@ def test_short_plan_verdicts_and_measurements() -> None:
     assert [r.status for r in res.results] == ['accepted', 'sigma_too_high', 'unreachable',
                                                'accepted']
     for r in (res.results[0], res.results[3]):
-        # 0.3 s at 200 Hz: about 61 samples in the window
-        assert 50 <= len(r.points) <= 62
+        # 0.3 s at 200 Hz: at most 61 samples in the window; a window short of MIN_FILL of
+        # them is probed again, so a loaded machine (late timer ticks) can give fewer, never
+        # less than that
+        assert MIN_FILL * 0.3 * 200.0 <= len(r.points) <= 62
         # systematic error of the drawn machine: within a few um, far above the noise
         assert 1e-8 < np.linalg.norm(r.error) < 1e-5
         assert np.all(r.scatter < 1e-8)

@@ -37,8 +37,7 @@ def make_executor(kind: str = 'events', context: Any = None,
         from rclpy.executors import SingleThreadedExecutor
         return SingleThreadedExecutor(context=context)
     if kind == 'multi':
-        from rclpy.executors import MultiThreadedExecutor
-        return MultiThreadedExecutor(num_threads=num_threads, context=context)
+        return _draining_multi_threaded(num_threads, context)
     if kind != 'events':
         raise ValueError(f'executor must be one of {EXECUTORS}, got {kind!r}')
     from rclpy.experimental import EventsExecutor
@@ -52,3 +51,27 @@ def make_executor(kind: str = 'events', context: Any = None,
         return EventsExecutor(context=context)
     finally:
         sys.stderr = saved
+
+
+def _draining_multi_threaded(num_threads: int | None, context: Any) -> Any:
+    """rclpy's MultiThreadedExecutor whose ``shutdown()`` also ends its thread pool.
+
+    In Jazzy's rclpy (7.1.5) ``Executor.shutdown()`` does not wait for outstanding
+    callbacks (the wait is skipped: the flag it tests was set just before) and the
+    MultiThreadedExecutor leaves its pool running, so a node destroyed right after
+    ``shutdown()`` could still be in one of its callbacks, or get one queued before
+    (printed at exit: ``The following exception was never retrieved: cannot use
+    Destroyable because destruction was requested``). Here ``shutdown()`` cancels the
+    callbacks not started yet and waits for the running ones; then the nodes can go.
+    """
+    from rclpy.executors import MultiThreadedExecutor
+
+    class DrainingMultiThreadedExecutor(MultiThreadedExecutor):
+        def shutdown(self, timeout_sec: float | None = None) -> bool:
+            done = bool(super().shutdown(timeout_sec))
+            pool = getattr(self, '_executor', None)  # rclpy's ThreadPoolExecutor
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+            return done
+
+    return DrainingMultiThreadedExecutor(num_threads=num_threads, context=context)

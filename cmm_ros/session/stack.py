@@ -188,22 +188,19 @@ class Stack:
         self.close()
 
     def close(self) -> None:
-        """Stop the side thread, remove and destroy every node, shut everything down."""
+        """Stop the side thread, shut the executors down (no callback runs after), then
+        destroy every node and shut the context down."""
         import rclpy
         self._sigint.restore()
         if self._side is not None:
             self._side.stop()
-        for node in self.nodes:
-            if node in self._side_nodes and self._side is not None:
-                self._side.executor.remove_node(node)
-            elif self.executor is not None:
-                self.executor.remove_node(node)
-            node.destroy_node()
-        self.nodes = []
         if self.executor is not None:
             self.executor.shutdown()
         if self._side is not None:
             self._side.executor.shutdown()
+        for node in self.nodes:
+            node.destroy_node()
+        self.nodes = []
         if self.context is not None:
             rclpy.try_shutdown(context=self.context)
 
