@@ -62,7 +62,8 @@ def _draining_multi_threaded(num_threads: int | None, context: Any) -> Any:
     ``shutdown()`` could still be in one of its callbacks, or get one queued before
     (printed at exit: ``The following exception was never retrieved: cannot use
     Destroyable because destruction was requested``). Here ``shutdown()`` cancels the
-    callbacks not started yet and waits for the running ones; then the nodes can go.
+    callbacks not started yet and waits for the running ones; then the nodes can go
+    (test/test_executors.py).
     """
     from rclpy.executors import MultiThreadedExecutor
 
@@ -72,6 +73,9 @@ def _draining_multi_threaded(num_threads: int | None, context: Any) -> Any:
             pool = getattr(self, '_executor', None)  # rclpy's ThreadPoolExecutor
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
+            for task in list(getattr(self, '_futures', ())):  # the handlers handed out
+                if not task.done():
+                    task.cancel()  # never started: closes its coroutine (no warning)
             return done
 
     return DrainingMultiThreadedExecutor(num_threads=num_threads, context=context)
