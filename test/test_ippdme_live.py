@@ -279,7 +279,9 @@ def test_a_part_program_over_ippdme_is_what_the_virtual_machine_measures(
     Monte Carlo's 95 % intervals are printed (one machine: not a coverage test)."""
     from cmm_ros.cli.measure import load_probe
     from cmm_ros.core.calibration.fit import virtual_machine
-    from cmm_ros.core.measure.program import Contacts, measure, plan, program_from_dict
+    from cmm_ros.core.measure.evaluation import measure
+    from cmm_ros.core.measure.planning import Contacts, plan
+    from cmm_ros.core.measure.program import program_from_dict
     from cmm_ros.core.measure.taskmc import task_monte_carlo
     from cmm_ros.core.measure.workpiece import load_workpiece, touch
     from cmm_ros.core.model.config_file import load_config

@@ -236,7 +236,7 @@ def test_run_live_contacts_lie_on_the_true_surface(tmp_path: Any) -> None:
     assert max(abs(z) for z in z_true) < 3.0, z_true
     # ... and the lobed true surface is not the nominal one (the check can fail)
     assert max(abs(z) for z in z_nominal) > 3.0, z_nominal
-    # tip centres and Contacts: what program.evaluate takes
+    # tip centres and Contacts: what evaluation.evaluate takes
     c = res.contacts['ball']
     np.testing.assert_allclose(c.centres, np.array([r.position for r in ball_req.rows])
                                - c.tip_radius * c.directions, rtol=0, atol=1e-15)
@@ -386,7 +386,8 @@ def test_run_live_measures_the_shipped_test_part(repo, tmp_path) -> None:
     part) touches, and every characteristic evaluates within its tolerance; the bag
     carries the program and the evaluated characteristics."""
     from cmm_ros.bag.reader import bag_info
-    from cmm_ros.core.measure.program import evaluate, load_program
+    from cmm_ros.core.measure.evaluation import evaluate
+    from cmm_ros.core.measure.program import load_program
     from cmm_ros.core.model.config import CmmConfig
     from cmm_ros.session.measure import MEASURE_RESULTS_NAME, parse_results_record, run_live
     program_file = repo / 'config' / 'programs' / 'test_part.yaml'

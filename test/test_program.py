@@ -11,16 +11,9 @@ import numpy as np
 import pytest
 
 from cmm_ros.core.measure.alignment import PartFrame
-from cmm_ros.core.measure.program import (
-    Contacts,
-    ProgramError,
-    evaluate,
-    ideal_contacts,
-    load_program,
-    measure,
-    plan,
-    program_from_dict,
-)
+from cmm_ros.core.measure.evaluation import evaluate, measure
+from cmm_ros.core.measure.planning import Contacts, ideal_contacts, plan
+from cmm_ros.core.measure.program import ProgramError, load_program, program_from_dict
 from cmm_ros.core.measure.workpiece import Workpiece, load_workpiece
 
 ROOT = Path(__file__).resolve().parents[1]

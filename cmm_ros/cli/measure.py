@@ -204,7 +204,7 @@ def report_measurement(program: Program, contacts: Any, config: Any, probe: Any,
     measurement : Measurement
     task : TaskMonteCarlo or None
     """
-    from ..core.measure.program import measure
+    from ..core.measure.evaluation import measure
     from ..core.measure.report import build_report
     from ..core.measure.taskcoverage import form_rms_of
     from ..core.measure.taskmc import (
@@ -274,7 +274,7 @@ def write_probing_bag(path: Path, program: Program, run: Any, config: Any, *,
         encode_trigger,
     )
     from ..bag.writer import BagWriter, make_session_config
-    from ..core.measure.program import plan
+    from ..core.measure.planning import plan
     with BagWriter(path, overwrite=overwrite, session_config=make_session_config(config)) as bag:
         bag.add_topic(REQUEST_TOPIC, CLOUD_TYPE)
         bag.add_topic(TRIGGER_TOPIC, CLOUD_TYPE)
@@ -306,7 +306,7 @@ def contacts_from_bag(path: Path, program: Program, config: Any, probe: Any
     """
     from ..bag.probing import ProbeCloudError, read_probe_requests, read_probe_triggers
     from ..bag.reader import BagReadError
-    from ..core.measure.program import Contacts, plan
+    from ..core.measure.planning import Contacts, plan
     from ..core.measure.taskmc import effective_tip_radius
     from ..core.model.kinematics import forward_masked
     if not path.is_file():

@@ -3,7 +3,7 @@
 The stack comes up in one process the way ``cmm session`` brings it up (the
 interferometer driver with ``simulator.workpiece`` and the machine seed, kinematics,
 the guard, optionally viz and the recorder), then :class:`MeasureDriver` sends each
-feature's planned points (:func:`cmm_ros.core.measure.program.plan`) as one
+feature's planned points (:func:`cmm_ros.core.measure.planning.plan`) as one
 ``probe/request`` and collects what comes back, matched **by identity**, never by
 order:
 
@@ -258,8 +258,8 @@ class LiveResult:
     Attributes
     ----------
     contacts : dict of str to Contacts
-        Per feature (``cmm_ros.core.measure.program.Contacts``): what
-        :func:`~cmm_ros.core.measure.program.evaluate` takes.
+        Per feature (``cmm_ros.core.measure.planning.Contacts``): what
+        :func:`~cmm_ros.core.measure.evaluation.evaluate` takes.
     requests : list of RequestOutcome
         In the program's feature order.
     counts : dict of str to int
@@ -408,8 +408,8 @@ def live_stack(config: CmmConfig, workpiece: str | Path | None, *, seed: int = 0
 
 def _evaluated(program: Any, contacts: Mapping[str, Any], log: Callable[[str], None]
                ) -> list[dict[str, Any]]:
-    """``program.evaluate`` summaries for the record; [] (said) when it cannot run."""
-    from ..core.measure.program import evaluate
+    """``evaluation.evaluate`` summaries for the record; [] (said) when it cannot run."""
+    from ..core.measure.evaluation import evaluate
     try:
         return [r.summary() for r in evaluate(program, contacts)]
     except ValueError as exc:
@@ -461,7 +461,7 @@ def run_live(program: Any, workpiece_path: str | Path | None, config: CmmConfig,
     ----------
     program : Program
         ``cmm_ros.core.measure.program.Program``; its points are
-        ``program.plan(program, part_frame)``. May be None when ``points`` is given.
+        ``planning.plan(program, part_frame)``. May be None when ``points`` is given.
     workpiece_path : str or Path or None
         The workpiece on the table (``simulator.workpiece``).
     config : CmmConfig
@@ -497,7 +497,7 @@ def run_live(program: Any, workpiece_path: str | Path | None, config: CmmConfig,
     RuntimeError
         The stack did not come up (no matched guard, no samples).
     """
-    from ..core.measure.program import Contacts
+    from ..core.measure.planning import Contacts
     probe_values = _probe_values(probe)
     plans = _live_plans(program, points, part_frame)
     r_eff = float(probe_values['tip_radius']) - float(probe_values['pretravel_mean'])
@@ -532,7 +532,7 @@ def run_live(program: Any, workpiece_path: str | Path | None, config: CmmConfig,
 def _live_plans(program: Any, points: Sequence[tuple[str, Any, Any]] | None,
                 part_frame: Any) -> list[Any]:
     """The features to probe: ``points`` as given, else the program's plan (checked)."""
-    from ..core.measure.program import plan
+    from ..core.measure.planning import plan
     if points is not None:
         from types import SimpleNamespace
         plans: list[Any] = [SimpleNamespace(name=n, points=np.asarray(p, dtype=float),

@@ -51,7 +51,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from ..yaml_io import read_yaml
 from .fit_common import MIN_POINTS
@@ -59,7 +59,6 @@ from .fit_common import MIN_POINTS
 __all__ = [
     'ProgramError',
     'FEATURE_KINDS',
-    'MIN_POINTS',
     'CHARACTERISTIC_KINDS',
     'FORM_KINDS',
     'ORIENTATION_KINDS',
@@ -69,21 +68,7 @@ __all__ = [
     'Program',
     'program_from_dict',
     'load_program',
-    'FeaturePlan',
-    'plan',
-    'Contacts',
-    'FeatureFit',
-    'CharacteristicResult',
-    'Measurement',
-    'measure',
-    'evaluate',
-    'ideal_contacts',
     'characteristic_unit',
-    'characteristic_value',
-    'characteristic_values',
-    'fit_features',
-    'fit_kind',
-    'nominal_values',
 ]
 
 
@@ -435,36 +420,3 @@ def _nominal_workpiece(name: str, features: Sequence[FeatureSpec]) -> Any:
     except WorkpieceError as exc:
         msg = _WP_PATH.sub(lambda m: f'program.features[{m.group(1)}].nominal.', str(exc))
         raise ProgramError(msg.replace('.nominal.:', '.nominal:')) from None
-
-
-
-# ------------------------------------------------------------------ re-exports
-#: Names of this module's ``__all__`` defined in :mod:`.planning` and :mod:`.evaluation`
-#: (loaded on first use: both import this module).
-_MOVED = {'planning': ('FeaturePlan', 'plan', 'Contacts', 'ideal_contacts'),
-          'evaluation': ('FeatureFit', 'CharacteristicResult', 'Measurement', 'measure',
-                         'evaluate', 'characteristic_value', 'characteristic_values',
-                         'fit_features', 'fit_kind', 'nominal_values')}
-
-if TYPE_CHECKING:
-    from .evaluation import (
-        CharacteristicResult,
-        FeatureFit,
-        Measurement,
-        characteristic_value,
-        characteristic_values,
-        evaluate,
-        fit_features,
-        fit_kind,
-        measure,
-        nominal_values,
-    )
-    from .planning import Contacts, FeaturePlan, ideal_contacts, plan
-
-
-def __getattr__(name: str) -> Any:
-    import importlib
-    for module, names in _MOVED.items():
-        if name in names:
-            return getattr(importlib.import_module(f'{__package__}.{module}'), name)
-    raise AttributeError(f'module {__name__!r} has no attribute {name!r}')

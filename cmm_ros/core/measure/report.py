@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ..uncertainty.decision import FAIL, PASS, decide
-from .program import CharacteristicResult
+from .evaluation import CharacteristicResult
 from .taskmc import CharacteristicUncertainty, coverage_interval
 
 __all__ = ['CONFORMS', 'DOES_NOT_CONFORM', 'UNDECIDED', 'NO_TOLERANCE', 'ReportRow',

@@ -18,7 +18,9 @@ import numpy as np
 
 from ..arrays import FloatArray
 from ..model.geometry import Geometry
-from .program import Contacts, Program, ideal_contacts, measure, plan
+from .evaluation import measure
+from .planning import Contacts, ideal_contacts, plan
+from .program import Program
 from .taskpopulation import effective_tip_radius
 
 __all__ = ['STREAM_MEASURE', 'CLEARANCE', 'SimulatedRun', 'simulate_run', 'true_values',
@@ -120,7 +122,7 @@ def true_values(program: Program, workpiece: Any, tip_radius: float = 0.25e-3,
 
     Sizes, distances, steps and angles: the characteristics of the workpiece's own
     features (their geometric surfaces, sampled exactly:
-    :func:`~cmm_ros.core.measure.program.ideal_contacts`). One-sided characteristics
+    :func:`~cmm_ros.core.measure.planning.ideal_contacts`). One-sided characteristics
     (form, perpendicularity, parallelism): of the true surface (form error included)
     at the program's points, probed without any error (``geometry`` as the machine and
     its model, an ideal probe of ``tip_radius``, no noise) -- the form of the geometric

@@ -21,16 +21,9 @@ from ..arrays import FloatArray
 from ..model.geometry import Geometry
 from ..model.kinematics import forward_ab, physical_lengths
 from ..simulation.simulator import PICOMETRE
-from .program import (
-    Contacts,
-    FeaturePlan,
-    Program,
-    characteristic_value,
-    characteristic_values,
-    fit_features,
-    fit_kind,
-    plan,
-)
+from .evaluation import characteristic_value, characteristic_values, fit_features, fit_kind
+from .planning import Contacts, FeaturePlan, plan
+from .program import Program
 
 __all__ = ['ProgramPoints', 'program_points', 'batch_values', 'cylinder_batch',
            'values_one_by_one', 'reference_fits', 'trigger_offsets', 'measure_points']

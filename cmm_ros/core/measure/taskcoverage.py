@@ -16,8 +16,8 @@ import numpy as np
 
 from ..arrays import FloatArray
 from ..model.geometry import Geometry
-from .evaluation import CharacteristicLabel
-from .program import Program, measure
+from .evaluation import CharacteristicLabel, measure
+from .program import Program
 from .simrun import STREAM_MEASURE, part_of_machine, probe_of_machine, simulate_run, true_values
 from .taskform import stated_forms
 from .taskmc import TaskMonteCarlo, coverage_interval, task_monte_carlo
@@ -235,7 +235,7 @@ def _rows(program: Program, task: TaskMonteCarlo, values: FloatArray, truth: Flo
 
 
 def form_rms_of(measurement: Any) -> dict[str, float]:
-    """RMS residual (m) of every fitted feature of a :class:`~.program.Measurement`."""
+    """RMS residual (m) of every fitted feature of a :class:`~.evaluation.Measurement`."""
     out = {}
     for name, f in measurement.fits.items():
         if f.fit is not None:

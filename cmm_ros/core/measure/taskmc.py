@@ -14,7 +14,7 @@ legs there (its own geometry: one machine's parameters are common to all its poi
 so the points' errors are correlated as on a real machine) with 1 nm white noise per
 reading (``noise_sigma``) and picometre quantisation; the points are computed with the
 configured geometry and every feature is fitted and every characteristic evaluated
-exactly as a measurement is (:func:`cmm_ros.core.measure.program.characteristic_value`),
+exactly as a measurement is (:func:`cmm_ros.core.measure.evaluation.characteristic_value`),
 tip compensation with the probe's effective (qualified) tip radius. The error of a
 characteristic on machine m is its value minus its value on the exact points.
 
