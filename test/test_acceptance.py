@@ -20,7 +20,7 @@ from cmm_ros.core.calibration.e0 import (
     predicted_length_sigma,
     run_length_test,
 )
-from cmm_ros.core.calibration.fit import STREAM_PROBING, virtual_machine
+from cmm_ros.core.calibration.probing_data import STREAM_PROBING, virtual_machine
 from cmm_ros.core.model.config import Tolerances
 from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.geometry import Geometry

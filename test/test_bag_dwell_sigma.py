@@ -19,8 +19,8 @@ from scipy.stats import t as t_dist
 from cmm_ros.bag import BagWriter
 from cmm_ros.cli.calibrate import probing_data_from_bag
 from cmm_ros.core.calibration.artifact import ball_plate, make_plan, standard_plate_poses
-from cmm_ros.core.calibration.fit import ProbingData, virtual_setup
 from cmm_ros.core.calibration.misfit import recorded_dwell_sigma, student_factor
+from cmm_ros.core.calibration.probing_data import ProbingData, virtual_setup
 from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import inverse
 from cmm_ros.session.plan import Target

@@ -16,7 +16,7 @@ from cmm_ros.bag.stream import (
     window_means_from_bag,
 )
 from cmm_ros.bag.synthetic import write_synthetic_session
-from cmm_ros.core.calibration.fit import dwell_means, window_means
+from cmm_ros.core.calibration.probing_data import dwell_means, window_means
 from cmm_ros.core.model.config import CmmConfig
 
 

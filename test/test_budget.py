@@ -9,7 +9,7 @@ import pytest
 from cmm_ros.core import preset
 from cmm_ros.core.model.config import CmmConfig
 from cmm_ros.core.model.errormodel import jacobian, output_covariance
-from cmm_ros.core.model.geometry import PARAMETER_GROUPS, PARAMETER_NAMES
+from cmm_ros.core.model.layout import PARAMETER_GROUPS, PARAMETER_NAMES
 from cmm_ros.core.uncertainty.budget import budget, region_budget
 
 DESIGN = preset('design')

@@ -16,16 +16,18 @@ from cmm_ros.core.calibration.artifact import (
     standard_plate_poses,
 )
 from cmm_ros.core.calibration.e0 import predicted_length_sigma, run_length_test
-from cmm_ros.core.calibration.fit import (
+from cmm_ros.core.calibration.fit import identify
+from cmm_ros.core.calibration.machine import (
     CalibrationError,
-    ProbingData,
     datum_basis,
-    dwell_means,
     gauge_basis,
     geometry_from_machine,
-    identify,
     machine_vector,
     predict_readings,
+)
+from cmm_ros.core.calibration.probing_data import (
+    ProbingData,
+    dwell_means,
     simulate_probing,
     virtual_machine,
     virtual_setup,
@@ -271,7 +273,7 @@ def test_block_covariance_equals_the_dense_formula(monkeypatch, with_prior):
 
 def test_residual_moments_equal_the_dense_residual_covariance():
     """diag, trace and Frobenius norm of (I - H) Sigma (I - H)^T without 3N x 3N matrices."""
-    from cmm_ros.core.calibration.fit import residual_moments
+    from cmm_ros.core.calibration.posterior import residual_moments
     rng = np.random.default_rng(3)
     n, p, n_sph = 40, 7, 9
     jd = rng.standard_normal((3 * n, p))

@@ -19,7 +19,7 @@ from cmm_ros.bag.reader import bag_info
 from cmm_ros.cli import CliError
 from cmm_ros.cli.calibrate import probing_data_from_bag
 from cmm_ros.core.calibration.artifact import ball_plate, make_plan, standard_plate_poses
-from cmm_ros.core.calibration.fit import virtual_setup, window_means
+from cmm_ros.core.calibration.probing_data import virtual_setup, window_means
 from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import inverse
 from cmm_ros.session.plan import Target

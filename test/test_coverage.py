@@ -22,9 +22,9 @@ from conftest import CONFIG, FAST_TIER, REPO, wait_for
 from scipy.stats import binomtest, chi2
 
 from cmm_ros.core.calibration.artifact import load_artifact, standard_plate_poses
-from cmm_ros.core.calibration.fit import (
+from cmm_ros.core.calibration.fit import identify
+from cmm_ros.core.calibration.probing_data import (
     STREAM_PROBING,
-    identify,
     simulate_probing,
     virtual_machine,
     virtual_setup,

@@ -18,7 +18,7 @@ from cmm_ros.core.calibration.e0 import (
     length_test_uncertainty,
     run_length_test,
 )
-from cmm_ros.core.calibration.fit import virtual_machine
+from cmm_ros.core.calibration.probing_data import virtual_machine
 from cmm_ros.core.model.config import Tolerances
 from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import forward

@@ -220,7 +220,7 @@ def test_correlation_validation_names_the_problem(tmp_path):
         gum_inputs.validate_correlation(np.eye(3))
     np.save(tmp_path / 'r.npy', r)
     np.testing.assert_array_equal(gum_inputs.load_correlation(tmp_path / 'r.npy'), r)
-    from cmm_ros.core.model.geometry import PARAMETER_NAMES
+    from cmm_ros.core.model.layout import PARAMETER_NAMES
     csv = tmp_path / 'r.csv'
     csv.write_text(','.join(PARAMETER_NAMES) + '\n'
                    + '\n'.join(','.join(f'{v:g}' for v in row) for row in r))

@@ -278,7 +278,7 @@ def test_a_part_program_over_ippdme_is_what_the_virtual_machine_measures(
     points equal the simulation's. Their errors against the true part and the task
     Monte Carlo's 95 % intervals are printed (one machine: not a coverage test)."""
     from cmm_ros.cli.measure import load_probe
-    from cmm_ros.core.calibration.fit import virtual_machine
+    from cmm_ros.core.calibration.probing_data import virtual_machine
     from cmm_ros.core.measure.evaluation import measure
     from cmm_ros.core.measure.planning import Contacts, plan
     from cmm_ros.core.measure.program import program_from_dict

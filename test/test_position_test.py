@@ -16,7 +16,7 @@ from cmm_ros.core.calibration.acceptance import (
     run_position_test,
 )
 from cmm_ros.core.calibration.e0 import length_test_uncertainty, run_length_test
-from cmm_ros.core.calibration.fit import virtual_machine
+from cmm_ros.core.calibration.probing_data import virtual_machine
 from cmm_ros.core.model.config import CmmConfig
 from cmm_ros.core.model.errormodel import jacobian
 from cmm_ros.core.simulation.simulator import PICOMETRE

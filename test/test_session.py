@@ -74,7 +74,7 @@ def test_cli_json_with_plan(tmp_path, capsys) -> None:
 def test_same_machine_with_calibrated_parameters(tmp_path, capsys) -> None:
     """cmm session --config F.yaml --machine-seed S measures the machine F.yaml was made on."""
     from cmm_ros.cli import main
-    from cmm_ros.core.calibration.fit import virtual_machine
+    from cmm_ros.core.calibration.probing_data import virtual_machine
     from cmm_ros.core.model.config_file import load_config
     from cmm_ros.core.model.errormodel import K95_3D, output_covariance
     cal = tmp_path / 'F.yaml'

@@ -11,7 +11,7 @@ import pytest
 from scipy.stats import binom
 
 from cmm_ros.core.calibration.artifact import load_artifact
-from cmm_ros.core.calibration.fit import virtual_machine
+from cmm_ros.core.calibration.probing_data import virtual_machine
 from cmm_ros.core.measure.features import fit_cylinder
 from cmm_ros.core.measure.probe import TouchProbe
 from cmm_ros.core.measure.probing_test import (

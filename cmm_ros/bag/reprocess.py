@@ -36,8 +36,9 @@ from numpy.typing import NDArray
 from ..core.arrays import BoolArray, FloatArray, Int64Array, IntArray
 from ..core.model.config import CmmConfig, ConfigError, config_from_parameters
 from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, KinematicsModel, jacobian
-from ..core.model.geometry import PARAMETER_NAMES, Geometry
+from ..core.model.geometry import Geometry
 from ..core.model.kinematics_model import published_model, recorded_model
+from ..core.model.layout import PARAMETER_NAMES
 from .outputs import CsvSink, McapSink, write_csv, write_mcap
 
 __all__ = ['Reprocessed', 'Difference', 'recompute', 'compare_points', 'explain',

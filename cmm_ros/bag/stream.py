@@ -516,7 +516,7 @@ def window_means_from_bag(path: str | os.PathLike[str], windows_ns: Any, *,
     n_samples : int
         Readings on ``topic``.
     """
-    from ..core.calibration.fit import window_means
+    from ..core.calibration.probing_data import window_means
     w = np.asarray(windows_ns, dtype=np.int64).reshape(-1, 2)
     means = np.full((w.shape[0], 3), np.nan)
     sigma = np.full((w.shape[0], 3), np.nan)
@@ -548,7 +548,7 @@ def dwell_means_from_bag(path: str | os.PathLike[str], target_log_ns: Any, *,
     ok : (K,) bool
     n_samples : int
     """
-    from ..core.calibration.fit import dwell_means
+    from ..core.calibration.probing_data import dwell_means
     tk = np.asarray(target_log_ns) * 1e-9
     ends = np.append(tk[1:], np.inf)
     means = np.full((tk.size, 3), np.nan)

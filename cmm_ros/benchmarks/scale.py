@@ -144,7 +144,7 @@ def write_calibration_bag(path: str | os.PathLike[str], artifact_file: Path, *,
     """
     from ..bag.writer import BagWriter
     from ..core.calibration.artifact import load_artifact, make_plan, standard_plate_poses
-    from ..core.calibration.fit import virtual_machine, virtual_setup
+    from ..core.calibration.probing_data import virtual_machine, virtual_setup
     from ..core.model.config_file import load_config
     from ..core.model.kinematics import inverse
     from ..session.plan import Target

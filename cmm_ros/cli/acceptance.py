@@ -24,7 +24,7 @@ from ..core.calibration.e0 import (
     predicted_length_sigma,
     run_length_test,
 )
-from ..core.calibration.fit import STREAM_ACCEPTANCE, virtual_machine
+from ..core.calibration.probing_data import STREAM_ACCEPTANCE, virtual_machine
 from ..core.model.config import CmmConfig
 from ..core.model.config_file import load_config, read_ros_parameters
 from ..core.model.geometry import Geometry, preset

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.model.geometry import PARAMETER_GROUPS
+from ..core.model.layout import PARAMETER_GROUPS
 from ..core.model.workspace import ENVELOPE_SIDE, cube_fit, reachability
 from ..core.uncertainty.budget import budget, region_budget
 from ._common import CliError, add_command, config_from_args, emit, table

@@ -32,24 +32,23 @@ from ..core.calibration.artifact import (
     plan_from_targets,
     standard_plate_poses,
 )
-from ..core.calibration.fit import (
-    DATUM,
+from ..core.calibration.fit import DATUM, PRIOR_TEXT, CalibrationResult, identify
+from ..core.calibration.machine import (
     MACHINE_PARAMETER_NAMES,
     MAPPING,
-    PRIOR_TEXT,
-    STREAM_VALIDATION,
     CalibrationError,
-    CalibrationResult,
-    ProbingData,
-    identify,
     machine_vector,
-    virtual_machine,
-    virtual_setup,
 )
 from ..core.calibration.misfit import (
     misfit_test,
     recorded_dwell_sigma,
     widen,
+)
+from ..core.calibration.probing_data import (
+    STREAM_VALIDATION,
+    ProbingData,
+    virtual_machine,
+    virtual_setup,
 )
 from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry

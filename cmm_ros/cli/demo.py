@@ -85,7 +85,7 @@ def _calibration_session(args: argparse.Namespace, cfg: Any, art: Any, true: Any
                          cal_bag: Path, log: Any) -> tuple[Any, list[Any], Any, int]:
     """Step 2: the ball plate probed on the machine: (plan, targets, session, probed)."""
     from ..core.calibration.artifact import make_plan, standard_plate_poses
-    from ..core.calibration.fit import virtual_setup
+    from ..core.calibration.probing_data import virtual_setup
     from ..session import Target, run_session
     seed = args.seed
     poses, centres = virtual_setup(art, standard_plate_poses(), seed)
@@ -123,7 +123,8 @@ def _calibration_session(args: argparse.Namespace, cfg: Any, art: Any, true: Any
 def _calibrate(cal_bag: Path, plan: Any, art: Any, cfg: Any, true: Any, seed: int,
                cal_file: Path, log: Any) -> Any:
     """Step 3: ``cmm calibrate`` of the recording; the calibrated configuration."""
-    from ..core.calibration.fit import CalibrationError, identify
+    from ..core.calibration.fit import identify
+    from ..core.calibration.machine import CalibrationError
     from ..core.model.config_file import load_config
     from .calibrate import bag_use_text, probing_data_from_bag, write_calibration
     data = probing_data_from_bag(cal_bag, plan, geometry=cfg.geometry)
@@ -145,7 +146,7 @@ def _calibrate(cal_bag: Path, plan: Any, art: Any, cfg: Any, true: Any, seed: in
 def _length_tests(cfg: Any, cal_cfg: Any, true: Any, seed: int) -> dict[str, Any]:
     """E0 of both configurations on the machine (the virtual ISO 10360-2 length test)."""
     from ..core.calibration.e0 import run_length_test
-    from ..core.calibration.fit import STREAM_ACCEPTANCE
+    from ..core.calibration.probing_data import STREAM_ACCEPTANCE
     from ..core.simulation.simulator import PICOMETRE
     e0 = {}
     for label, geom in (('nominal', cfg.geometry), ('calibrated', cal_cfg.geometry)):
@@ -204,7 +205,7 @@ def _demo(args: argparse.Namespace) -> int:
     """The main job with the loop closed: see the module docstring. Default configuration: the live
     stack (config/cmm.yaml semantics).
     """
-    from ..core.calibration.fit import virtual_machine
+    from ..core.calibration.probing_data import virtual_machine
     from ..session import default_plan, plot_session, run_session, summary_text
     from .calibrate import load_artifact_file
 

@@ -151,7 +151,7 @@ def true_machine(args: argparse.Namespace, cfg: Any) -> tuple[Any, Any, str]:
     configuration; for a calibrated ``--config`` the nominal one recorded beside it
     (``<file>.covariance.yaml``, as ``cmm acceptance-test``).
     """
-    from ..core.calibration.fit import virtual_machine
+    from ..core.calibration.probing_data import virtual_machine
     from .calibrate import recorded_nominal
     nominal = recorded_nominal(args.config) if args.config is not None else None
     source = 'the calibration\'s recorded nominal configuration'

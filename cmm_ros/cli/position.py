@@ -25,7 +25,9 @@ from ..core.calibration.acceptance import (
     run_position_test,
 )
 from ..core.calibration.e0 import LengthTestResult, run_length_test
-from ..core.calibration.fit import STREAM_ACCEPTANCE, CalibrationError, identify, virtual_machine
+from ..core.calibration.fit import identify
+from ..core.calibration.machine import CalibrationError
+from ..core.calibration.probing_data import STREAM_ACCEPTANCE, virtual_machine
 from ..core.model.config import CmmConfig, ConfigError
 from ..core.model.config_file import load_config
 from ..core.model.geometry import Geometry

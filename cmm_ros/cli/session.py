@@ -110,7 +110,7 @@ def session_machine(args: argparse.Namespace, cfg: Any) -> tuple[Any, str]:
     one recorded beside a calibrated ``--config`` (``FILE.covariance.yaml``), else the
     configuration's own geometry and tolerances.
     """
-    from ..core.calibration.fit import virtual_machine
+    from ..core.calibration.probing_data import virtual_machine
     from .calibrate import recorded_nominal
     seed = args.seed if args.machine_seed is None else args.machine_seed
     if seed < 0:

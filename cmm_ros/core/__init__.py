@@ -3,7 +3,7 @@
 from .model.config import CmmConfig, ConfigError, Tolerances
 from .model.config_file import load_config
 from .model.errormodel import K95_3D, jacobian, output_covariance, principal_sigma
-from .model.geometry import PARAMETER_NAMES, PRESETS, Geometry, GeometryError, preset
+from .model.geometry import PRESETS, Geometry, GeometryError, preset
 from .model.kinematics import (
     InconsistentLengthsError,
     KinematicsError,
@@ -11,6 +11,7 @@ from .model.kinematics import (
     forward_masked,
     inverse,
 )
+from .model.layout import PARAMETER_NAMES
 
 __all__ = [
     'CmmConfig', 'ConfigError', 'load_config',

@@ -55,7 +55,7 @@ This module holds the fit and its result; the machine parameters and the reading
 model live in :mod:`cmm_ros.core.calibration.machine`, the probing data (recorded and
 simulated) in :mod:`cmm_ros.core.calibration.probing_data`, the linearisation at the
 solution (identifiability, posterior covariance) in
-:mod:`cmm_ros.core.calibration.posterior`; their public names are importable from here.
+:mod:`cmm_ros.core.calibration.posterior`; each name is imported from its own module.
 """
 
 from __future__ import annotations
@@ -69,9 +69,6 @@ from scipy.optimize import least_squares
 from ..arrays import FloatArray
 from ..model.geometry import Geometry
 from ..model.kinematics import forward_masked, inverse
-from . import machine as _machine
-from . import posterior as _posterior
-from . import probing_data as _probing_data
 from .artifact import (
     Artifact,
     ArtifactError,
@@ -80,7 +77,6 @@ from .artifact import (
     rotation_matrix,
     rotation_vector,
 )
-from .machine import *  # noqa: F403 - re-exported (machine.__all__)
 from .machine import (
     MACHINE_PARAMETER_NAMES,
     MAPPING,
@@ -91,9 +87,7 @@ from .machine import (
     geometry_from_machine,
     machine_vector,
 )
-from .posterior import *  # noqa: F403 - re-exported (posterior.__all__)
 from .posterior import _Linearisation
-from .probing_data import *  # noqa: F403 - re-exported (probing_data.__all__)
 from .probing_data import ProbingData
 
 __all__ = [
@@ -104,10 +98,6 @@ __all__ = [
     'DATUM',
     'PRIOR_TEXT',
 ]
-# the public names of the submodules, re-exported
-__all__ += _machine.__all__
-__all__ += _posterior.__all__
-__all__ += _probing_data.__all__
 
 DATUM = ('inner constraints relative to the nominal geometry: sum(da_i) = 0, '
          'sum(db_i) = 0, sum(a0_i db_i - b0_i da_i) = 0 (centroid and mean orientation '
@@ -189,7 +179,7 @@ class CalibrationResult:
 
 
 def _canonical_names() -> tuple[str, ...]:
-    from ..model.geometry import PARAMETER_NAMES
+    from ..model.layout import PARAMETER_NAMES
     return PARAMETER_NAMES
 
 

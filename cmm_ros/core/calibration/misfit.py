@@ -47,13 +47,10 @@ from scipy.stats import t as t_dist
 from ..arrays import FloatArray
 from ..model.geometry import Geometry
 from .artifact import Artifact
-from .fit import (
-    CalibrationResult,
-    ProbingData,
-    datum_basis,
-    prior_machine_covariance,
-    residual_moments,
-)
+from .fit import CalibrationResult, prior_machine_covariance
+from .machine import datum_basis
+from .posterior import residual_moments
+from .probing_data import ProbingData
 
 __all__ = ['MisfitTest', 'misfit_test', 'widen', 'DEFAULT_ALPHA', 'dwell_sigma_floor',
            'student_factor', 'recorded_dwell_sigma']

@@ -143,7 +143,7 @@ def measure_coverage(program: Program, workpiece: Any, config: Any, probe: Any,
     mc_config = _mc_config(config, artifact, seeds[0], samples, calibrated, calib)
 
     def run_on(seed: int, model: Geometry) -> Any:
-        from ..calibration.fit import virtual_machine
+        from ..calibration.probing_data import virtual_machine
         part = part_of_machine(workpiece, seed) if drawn_parts else workpiece
         return simulate_run(program, part,
                             virtual_machine(config.geometry, config.tolerances, seed), model,
@@ -248,13 +248,9 @@ def _calibrate(config: Any, artifact: Any, seed: int, samples: int
                ) -> tuple[Geometry, FloatArray]:
     """``cmm calibrate --simulate --seed S``: the calibrated geometry and its posterior."""
     from ..calibration.artifact import standard_plate_poses
-    from ..calibration.fit import (
-        STREAM_PROBING,
-        identify,
-        virtual_machine,
-        virtual_setup,
-    )
-    from ..calibration.fit import simulate_probing as probe_plate
+    from ..calibration.fit import identify
+    from ..calibration.probing_data import STREAM_PROBING, virtual_machine, virtual_setup
+    from ..calibration.probing_data import simulate_probing as probe_plate
     true = virtual_machine(config.geometry, config.tolerances, seed)
     poses, centres = virtual_setup(artifact, standard_plate_poses(), seed)
     data = probe_plate(artifact, true, poses, np.random.default_rng([seed, STREAM_PROBING]),

@@ -8,7 +8,7 @@ translates, each leg equation is a sphere about the planar joint offset
 ``b_i = Rf_i sin thf_i - Rp_i sin thp_i`` (model.md section 3).
 
 The 15 parameters are ordered canonically as in the source (named layout, groups and
-slices: :mod:`cmm_ros.core.model.layout`, re-exported here)::
+slices: :mod:`cmm_ros.core.model.layout`)::
 
     l1 l2 l3  Rp1 Rp2 Rp3  Rf1 Rf2 Rf3  thp1 thp2 thp3  thf1 thf2 thf3
 
@@ -27,31 +27,11 @@ from typing import Any
 import numpy as np
 
 from ..arrays import FloatArray
-from .layout import (
-    GROUPS,
-    LEG_PARAMETER_KINDS,
-    LEGS,
-    N_PARAMS,
-    PARAMETER_GROUPS,
-    PARAMETER_NAMES,
-    PARAMETER_UNITS,
-    leg_block_indices,
-    lookup,
-)
+from .layout import GROUPS, LEGS, N_PARAMS, lookup
 from .machines import joint_offsets as planar_joint_offsets
 
-__all__ = [
-    'PARAMETER_NAMES',
-    'PARAMETER_GROUPS',
-    'PARAMETER_UNITS',
-    'GeometryError',
-    'Geometry',
-    'PRESETS',
-    'preset',
-    'leg_block_indices',
-    'N_PARAMS',
-    'LEG_PARAMETER_KINDS',
-]
+__all__ = ['GeometryError', 'Geometry', 'PRESETS', 'PRESET_NOTES', 'preset', 'as_vec3',
+           'refuse_unknown_keys', 'MAX_LENGTH']
 
 
 class GeometryError(ValueError):

@@ -29,8 +29,9 @@ import numpy as np
 
 from ..arrays import FloatArray
 from ..model.errormodel import jacobian, validate_parameter_covariance
-from ..model.geometry import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, Geometry
+from ..model.geometry import Geometry
 from ..model.kinematics import as_points
+from ..model.layout import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS
 
 __all__ = ['BudgetRow', 'Budget', 'RegionBudget', 'budget', 'region_budget', 'SortKey',
            'group_of']

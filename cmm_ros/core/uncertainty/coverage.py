@@ -411,8 +411,8 @@ def simulated_probing(artifact: Any, true: Any, seed: int, *, samples: int,
     ProbingData
     """
     from ..calibration.artifact import standard_plate_poses
-    from ..calibration.fit import STREAM_PROBING, simulate_probing, virtual_setup
     from ..calibration.misfit import dwell_sigma_floor
+    from ..calibration.probing_data import STREAM_PROBING, simulate_probing, virtual_setup
     poses, centres = virtual_setup(artifact, standard_plate_poses(), seed)
     if error_scale is not None:
         centres = scaled_artifact_errors(artifact, centres, error_scale)
@@ -462,8 +462,9 @@ def simulated_calibration(config: Any, artifact: Any, seed: int, *, prior: bool 
     (:func:`~cmm_ros.core.calibration.misfit.misfit_test`, widening the posterior of a fit
     worse than predicted) unless ``misfit=False``.
     """
-    from ..calibration.fit import identify, virtual_machine
+    from ..calibration.fit import identify
     from ..calibration.misfit import misfit_test, widen
+    from ..calibration.probing_data import virtual_machine
     if distribution not in BUILD_DISTRIBUTIONS:
         raise ValueError(f'distribution must be one of {", ".join(BUILD_DISTRIBUTIONS)}, '
                          f'got {distribution!r}')

@@ -33,7 +33,8 @@ from scipy import special
 
 from ..arrays import FloatArray, as_float_array
 from ..model.config import CmmConfig
-from ..model.geometry import PARAMETER_NAMES, GeometryError
+from ..model.geometry import GeometryError
+from ..model.layout import PARAMETER_NAMES
 from ..model.machines import normal_deviations
 from .montecarlo import sample_parameters
 
