@@ -15,6 +15,8 @@ from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: E402
 from cmm_ros.nodes.executors import EXECUTORS, make_executor  # noqa: E402
 
 
+# one thread on purpose: the second callback is queued behind the first
+@pytest.mark.filterwarnings('ignore:MultiThreadedExecutor is used with a single thread')
 def test_multi_executor_shutdown_returns_with_no_callback_running(ros_context) -> None:
     """Jazzy's MultiThreadedExecutor.shutdown() returned while its pool still ran a
     callback (and could start a queued one); a node destroyed then raised 'cannot use
