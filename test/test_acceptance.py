@@ -21,7 +21,7 @@ from cmm_ros.core.calibration.e0 import (
     run_length_test,
 )
 from cmm_ros.core.calibration.probing_data import STREAM_PROBING, virtual_machine
-from cmm_ros.core.model.config import Tolerances
+from cmm_ros.core.model.config import ConfigError, Tolerances
 from cmm_ros.core.model.config_file import load_config
 from cmm_ros.core.model.geometry import Geometry
 from cmm_ros.core.model.kinematics import forward, inverse
@@ -63,6 +63,29 @@ def test_predicted_length_sigma_matches_finite_differences():
     pts = forward(legs, geo).reshape(ends.shape)
     dl = (np.linalg.norm(pts[:, :, 1] - pts[:, :, 0], axis=2) - lengths) / h
     assert np.allclose(sig, np.abs(dl) * s, rtol=1e-4, atol=1e-15)
+
+
+def test_cli_calibrate_no_prior_says_its_file_is_refused(tmp_path, capsys):
+    """A datum fit's covariance is zero along the directions its datum fixes: the nodes
+    refuse it as tolerance.covariance, and cmm calibrate says so in the file and on the
+    console instead of 'use as --config'; the MAP fit's file says it loads, and does."""
+    out = tmp_path / 'datum.yaml'
+    assert main(['calibrate', '--simulate', '--seed', '1', '--no-prior', '--out', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f'{out} is not loadable by the nodes as it is' in text
+    head = out.read_text().split('/**:')[0]
+    assert 'NOT loadable' in head and 'use as' not in head
+    assert 'tolerance.allow_implausible_covariance' in head
+    with pytest.raises(ConfigError, match='implausibly small'):
+        load_config(out)
+    told = tmp_path / 'datum_told.yaml'   # what the message says to set, and it loads
+    told.write_text(out.read_text() + '    tolerance.allow_implausible_covariance: true\n')
+    assert load_config(told).covariance is not None
+    ok = tmp_path / 'map.yaml'
+    assert main(['calibrate', '--simulate', '--seed', '1', '--out', str(ok)]) == 0
+    assert 'not loadable' not in capsys.readouterr().out
+    assert 'use as' in ok.read_text().split('/**:')[0]
+    assert load_config(ok).covariance is not None
 
 
 def test_cli_calibrate_then_acceptance(tmp_path, capsys):

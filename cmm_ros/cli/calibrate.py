@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,7 @@ from ..core.calibration.probing_data import (
     virtual_machine,
     virtual_setup,
 )
-from ..core.model.config import CmmConfig
+from ..core.model.config import COVARIANCE_FLOOR, CmmConfig, covariance_ratio
 from ..core.model.geometry import Geometry
 from ..core.model.kinematics import KinematicsError, forward
 from ..core.uncertainty.coverage import simulated_probing
@@ -286,18 +287,44 @@ def covariance_path(out: Path) -> Path:
     return out.with_name(out.stem + '.covariance.yaml')
 
 
+def calibrated_config(result: CalibrationResult, config: CmmConfig) -> CmmConfig:
+    """The configuration the calibrated parameters file states: the identified geometry,
+    ``config``'s tolerances and convention, the posterior as ``tolerance.covariance``."""
+    return CmmConfig(result.geometry, config.tolerances, config.convention,
+                     config.coverage_factor, result.covariance_canonical)
+
+
+def loading_refusal(result: CalibrationResult, config: CmmConfig) -> str | None:
+    """Why the nodes would refuse the calibrated configuration (its covariance claims less
+    than :data:`~cmm_ros.core.model.config.COVARIANCE_FLOOR` of the tolerances along some
+    kinematic direction, as a datum fit's does along the directions its datum fixes), or
+    None when they load it."""
+    ratio = covariance_ratio(calibrated_config(result, config))
+    if ratio >= COVARIANCE_FLOOR:
+        return None
+    why = (f'its covariance claims {ratio:.3g} of the tolerances along one kinematic '
+           f'direction (at least {COVARIANCE_FLOOR:g} accepted), which the nodes refuse '
+           'unless tolerance.allow_implausible_covariance is set')
+    if result.method != 'map':
+        why += ('; a datum fit (--no-prior) fixes 3 directions by its datum instead of '
+                'measuring them: the MAP fit (without --no-prior) writes a file they load')
+    return why
+
+
 def write_calibration(result: CalibrationResult, config: CmmConfig, out: Path,
                       extra: dict[str, Any]) -> Path:
     """Write the calibrated parameters file and its covariance companion."""
     from ._common import to_jsonable
-    cal = CmmConfig(result.geometry, config.tolerances, config.convention,
-                    config.coverage_factor, result.covariance_canonical)
+    cal = calibrated_config(result, config)
     cov_file = covariance_path(out)
     fit = ('MAP fit with the tolerance prior' if result.method == 'map'
            else 'least squares with an inner-constraint datum (no prior)')
+    refusal = loading_refusal(result, config)
+    use = ('use as\n# --config or --params-file.\n' if refusal is None else 'NOT loadable\n'
+           + textwrap.fill(f'as it is: {refusal}.', 90, initial_indent='# ',
+                           subsequent_indent='# ') + '\n')
     header = (f'# Calibrated cmm_ros parameters (cmm calibrate, {result.source}).\n'
-              f'# Geometry identified against artifact {result.artifact!r} ({fit}); use as\n'
-              '# --config or --params-file.\n'
+              f'# Geometry identified against artifact {result.artifact!r} ({fit}); {use}'
               '# tolerance.covariance: the 15x15 parameter covariance after calibration\n'
               '# (row-major, canonical order l1..3 Rp1..3 Rf1..3 thp1..3 thf1..3; SI), which\n'
               '# the nodes publish J Lambda J^T from. tolerance.leg..frame_angle are the input\n'
@@ -394,6 +421,9 @@ def _calibrate(args: argparse.Namespace) -> int:
     if args.out is not None:
         cov = write_calibration(result, cfg, args.out, extra)
         files = {'parameters': str(args.out), 'covariance': str(cov)}
+        refusal = loading_refusal(result, cfg)
+        if refusal is not None:
+            files['refused'] = refusal
     if args.plot is not None:
         plot_calibration(result, args.plot)
     text = _calibration_text(result, validation, files,
@@ -450,6 +480,9 @@ def _calibration_text(res: CalibrationResult, validation: dict[str, Any] | None,
                               for k in ('nominal', 'calibrated', 'true')], fmt='{:.4f}')]
     if files:
         lines += ['', f"wrote {files['parameters']} and {files['covariance']}"]
+        if files.get('refused'):
+            lines.append(f"{files['parameters']} is not loadable by the nodes as it is: "
+                         f"{files['refused']}")
     return '\n'.join(lines)
 
 
