@@ -2,7 +2,10 @@
 
 Issue 23 asks that a tolerance reach the published covariance through at most five files,
 in one direction, validated once; it takes six, one of them only for the per-leg vector
-check that ``Tolerances`` shares with ``Geometry``. The route is followed at run time: a
+check that ``Tolerances`` shares with ``Geometry`` (geometry.as_vec3). Five would need that
+check in config.py: then geometry.py would import config.py, which imports geometry.py
+(a cycle), or Geometry would join config.py (over 800 lines), or Tolerances would keep a
+second copy of the check; none is done. The route is followed at run time: a
 profile hook sees every call into ``cmm_ros`` while a kinematics node is built from
 ``config/cmm.yaml`` (or a calibrated file with a full ``tolerance.covariance``) and
 solves one sample. A call is on the route when one of its arguments is a form of the
