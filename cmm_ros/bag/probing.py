@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 
 from ..core.arrays import FloatArray, Int64Array
 from ..wire import CMM_FRAME
-from .reader import BagReadError, iter_messages
+from .reader import iter_messages
+from .scan import BagReadError
 
 __all__ = ['ProbeCloudError', 'CloudField', 'Cloud', 'decode_cloud', 'encode_cloud',
            'REQUEST_FIELDS', 'TRIGGER_FIELDS', 'encode_request', 'encode_trigger',

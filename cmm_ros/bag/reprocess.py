@@ -35,9 +35,9 @@ from numpy.typing import NDArray
 
 from ..core.arrays import BoolArray, FloatArray, Int64Array, IntArray
 from ..core.model.config import CmmConfig, ConfigError, config_from_parameters
-from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, KinematicsModel, jacobian
+from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, jacobian
 from ..core.model.geometry import Geometry
-from ..core.model.kinematics_model import published_model, recorded_model
+from ..core.model.kinematics_model import KinematicsModel, published_model, recorded_model
 from ..core.model.layout import PARAMETER_NAMES
 from .outputs import CsvSink, McapSink, write_csv, write_mcap
 
@@ -376,7 +376,8 @@ def reprocess_bag(path: str | os.PathLike[str], config: CmmConfig | None = None,
     """
     import time
 
-    from .reader import DEFAULT_LIMITS, bag_info
+    from .info import bag_info
+    from .reader import DEFAULT_LIMITS
     from .stream import BATCH, iter_batches
     from .trust import check_topic
 

@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 
 from ..core.model.config import CmmConfig
-from ..core.model.errormodel import KinematicsModel, output_covariance
+from ..core.model.errormodel import output_covariance
 from ..core.model.geometry import Geometry
 from ..core.model.kinematics import forward, inverse
+from ..core.model.kinematics_model import KinematicsModel
 from ..core.uncertainty.montecarlo import run_monte_carlo
 from . import NumberOption, median_time
 

@@ -160,7 +160,8 @@ def taskmc_case(machines: int, baseline: int, repeats: int, quiet: bool = False
         trigger_offsets,
         values_one_by_one,
     )
-    from ..core.measure.taskmc import draw_machines, population_of, task_monte_carlo
+    from ..core.measure.taskmc import task_monte_carlo
+    from ..core.measure.taskpopulation import draw_machines, population_of
     from ..core.model.config import CmmConfig
     prog, cfg, probe = scaled_program(51), CmmConfig(), TouchProbe()
     pp = program_points(prog, probe.tip_radius)

@@ -27,18 +27,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..nodes.processes import Proc, exe, spin_for
 from . import NumberOption
-from ._ros import (
-    Proc,
-    exe,
-    kin_overrides,
-    kin_ros_args,
-    machine_info,
-    make_executor,
-    median,
-    spin_for,
-    start_run,
-)
+from ._ros import kin_overrides, kin_ros_args, machine_info, make_executor, median, start_run
 
 SUITE_NAME = 'batch'
 
@@ -147,7 +138,7 @@ def _cpu_s(proc: Proc) -> float:
 
 def _wait_drained(ex: Any, bag: Path, quiet: float = 1.5, timeout: float = 60.0) -> None:
     """Until the recorder's file (flushed every 0.5 s) stopped growing for ``quiet`` s."""
-    from ._ros import spin_until
+    from ..nodes.processes import spin_until
     last, still, end = -1, time.monotonic(), time.monotonic() + timeout
     while time.monotonic() < end:
         size = bag.stat().st_size if bag.exists() else 0
@@ -192,8 +183,8 @@ def run_multiprocess(rate: float, block: int, duration: float, bag: Path,
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
 
+    from ..nodes.processes import spin_until
     from ..nodes.qos import diagnostics_qos
-    from ._ros import spin_until
 
     n_target = max(1, int(rate * duration) // block) * block
     rec = Proc(exe('session_recorder') + [

@@ -34,8 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from ..nodes.processes import Proc, exe, spin_until
 from . import NumberOption
-from ._ros import Proc, exe, machine_info, median, report_machine, spin_until
+from ._ros import machine_info, median, report_machine
 
 SUITE_NAME = 'recording'
 #: Default of --rec-rates, Hz.
@@ -142,9 +143,9 @@ def write_block_bag(path: Path, n: int, block: int = 10000, rate: float = 1e6) -
     from ..bag.synthetic import scan_points
     from ..bag.writer import BagWriter
     from ..core.model.config import CmmConfig
-    from ..core.model.errormodel import KinematicsModel
     from ..core.model.geometry import Geometry
     from ..core.model.kinematics import inverse
+    from ..core.model.kinematics_model import KinematicsModel
     from ..nodes.batch import pack_legs, pack_probe
     cfg = CmmConfig()
     model = KinematicsModel(cfg.geometry, cfg.parameter_covariance)
@@ -173,10 +174,11 @@ def run_replay(bag: Path, topic: str, type_name: str, samples_per_message: int,
     """Play ``topic`` of ``bag`` as fast as possible into a raw counting subscriber."""
     import rclpy
 
+    from ..nodes.node_base import message_class
+    from ..nodes.processes import spin_for
     from ..nodes.qos import data_qos
-    from ..nodes.recorder_node import message_class
     from ..nodes.replay_node import BagReplay
-    from ._ros import make_executor, spin_for
+    from ._ros import make_executor
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx, args=[])

@@ -24,17 +24,15 @@ import argparse
 import time
 from typing import Any
 
+from ..nodes.processes import Proc, exe, spin_for
 from . import NumberOption
 from ._ros import (
     EXECUTORS,
-    Proc,
     StampSink,
-    exe,
     kin_overrides,
     kin_ros_args,
     machine_info,
     make_echo_node,
-    spin_for,
     start_run,
 )
 from ._ros import median as _median
@@ -111,7 +109,7 @@ def run_multiprocess(chain: str, rate: float, duration: float,
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
-    from ._ros import spin_until
+    from ..nodes.processes import spin_until
 
     ros = ['--ros-args', '-p', f'rate_hz:={float(rate)}', '-p',
            'simulator.true_geometry:=nominal', '--log-level', 'warn']

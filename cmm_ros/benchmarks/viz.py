@@ -53,7 +53,7 @@ class _Pusher:
 
     def __init__(self, ex: Any, pub: Any, samples: int, p: np.ndarray,
                  upper: tuple[float, float, float, float, float, float]) -> None:
-        from ..nodes.messages import ProbeEncoder
+        from ..wire.cdr import ProbeEncoder
         self.ex, self.pub, self.samples, self.p, self.upper = ex, pub, samples, p, upper
         self.enc = ProbeEncoder('cmm_frame')
 

@@ -8,7 +8,9 @@ from typing import Any
 
 import yaml
 
-from ..bag.reader import DEFAULT_LIMITS, BagReadError, Limits, bag_info
+from ..bag.info import bag_info
+from ..bag.reader import DEFAULT_LIMITS
+from ..bag.scan import BagReadError, Limits
 from ..core.model.geometry import PRESETS
 from ._common import CliError, emit, table
 

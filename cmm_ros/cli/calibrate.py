@@ -143,7 +143,9 @@ def probing_data_from_bag(bag: Path, plan: Plan, *, match_tolerance: float = 1e-
     else widened by a Student factor (:func:`cmm_ros.core.calibration.misfit.recorded_dwell_sigma`,
     ``truth['dwell_sigma']``).
     """
-    from ..bag.reader import BagReadError, bag_info, read_probe_points
+    from ..bag.info import bag_info
+    from ..bag.reader import read_probe_points
+    from ..bag.scan import BagReadError
     from ..bag.stream import dwell_means_from_bag, window_means_from_bag
     from ..session.report import RESULTS_METADATA_NAME, parse_results_record
     try:
@@ -230,7 +232,7 @@ def _dwell_sigma(data: ProbingData, session: Any, counts: Any) -> tuple[ProbingD
 def _streamed(bag: Path, total: int, fn: Any, windows: Any) -> tuple[Any, Any, Any]:
     """Dwell means of ``/joint_states`` read chunk by chunk (:mod:`cmm_ros.bag.stream`:
     memory bounded by the open windows, not the bag), with a progress bar."""
-    from ..bag.reader import BagReadError
+    from ..bag.scan import BagReadError
     from ._common import progress
     with progress(total=total, desc='joint_states', unit='msg', unit_scale=True) as bar:
         try:
@@ -260,7 +262,8 @@ def bag_use_text(truth: dict[str, Any]) -> str:
 
 
 def _bag_session(bag: Path) -> dict[str, Any]:
-    from ..bag.reader import BagReadError, bag_info
+    from ..bag.info import bag_info
+    from ..bag.scan import BagReadError
     try:
         info = bag_info(bag)
     except BagReadError as exc:

@@ -16,16 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from ..core.model.errormodel import KinematicsModel
+from ..core.model.kinematics_model import KinematicsModel
 from ..core.uncertainty.coverage import (
     BUILD_DISTRIBUTIONS,
     ENVELOPE_POINT_NAMES,
     K95_3D,
-    CoverageResult,
     calibration_coverage,
     coverage_over_machines,
     envelope_points,
 )
+from ..core.uncertainty.coverage_counts import CoverageResult
 from ._common import (
     CliError,
     add_command,

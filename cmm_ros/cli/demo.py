@@ -347,7 +347,7 @@ def _measure_part(cal_cfg: Any, true: Any, seed: int, out: Path,
     ``out/measure.mcap`` and ``out/measure.json``; each deviation from the part's truth
     (which the simulator knows) is shown beside its U."""
     from ..core.measure.program import load_program
-    from ..core.measure.taskmc import true_values
+    from ..core.measure.simrun import true_values
     from ..core.measure.workpiece import load_workpiece
     from ..session.measure import run_live
     from .measure import load_probe, probe_parameters, report_measurement

@@ -207,12 +207,8 @@ def report_measurement(program: Program, contacts: Any, config: Any, probe: Any,
     from ..core.measure.evaluation import measure
     from ..core.measure.report import build_report
     from ..core.measure.taskcoverage import form_rms_of
-    from ..core.measure.taskmc import (
-        STREAM_MEASURE,
-        budget_lines,
-        stated_forms,
-        task_monte_carlo,
-    )
+    from ..core.measure.taskform import stated_forms
+    from ..core.measure.taskmc import STREAM_MEASURE, budget_lines, task_monte_carlo
     meas = measure(program, contacts)
     task = None
     info = dict(info or {})
@@ -305,9 +301,9 @@ def contacts_from_bag(path: Path, program: Program, config: Any, probe: Any
     keeps its last contact; a planned point without a contact row is NaN (not found).
     """
     from ..bag.probing import ProbeCloudError, read_probe_requests, read_probe_triggers
-    from ..bag.reader import BagReadError
+    from ..bag.scan import BagReadError
     from ..core.measure.planning import Contacts, plan
-    from ..core.measure.taskmc import effective_tip_radius
+    from ..core.measure.taskpopulation import effective_tip_radius
     from ..core.model.kinematics import forward_masked
     if not path.is_file():
         raise CliError(f'--from-bag {path}: no such file')
@@ -397,7 +393,8 @@ def _measure(args: argparse.Namespace) -> int:
                            'elapsed_s': res.elapsed}
         info['outcomes'] = dict(res.counts)
     elif args.simulate:
-        from ..core.measure.taskmc import STREAM_MEASURE, simulate_run, true_values
+        from ..core.measure.simrun import simulate_run, true_values
+        from ..core.measure.taskmc import STREAM_MEASURE
         true, _, source = true_machine(args, cfg)
         run = simulate_run(prog, wp, true, cfg.geometry, probe,
                            np.random.default_rng([args.machine_seed, STREAM_MEASURE]),

@@ -42,6 +42,7 @@ from ..core.model.config import CmmConfig
 from ..core.model.geometry import Geometry
 from ..core.model.guard import GuardLimits, WorkspaceGuard
 from ..core.model.kinematics import physical_lengths
+from ..core.model.machines import draw_true_geometry
 from ..core.simulation.probing import (
     OUTCOMES,
     ProbingMachine,
@@ -50,13 +51,7 @@ from ..core.simulation.probing import (
     TriggerEvent,
     WorkpieceWorld,
 )
-from ..core.simulation.simulator import (
-    PICOMETRE,
-    BeamSettings,
-    Samples,
-    VirtualMachine,
-    draw_true_geometry,
-)
+from ..core.simulation.simulator import PICOMETRE, BeamSettings, Samples, VirtualMachine
 from ..wire import shown
 from . import diagnostics as diag
 from .batch import BlockError, pack_legs_cdr

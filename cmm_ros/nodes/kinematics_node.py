@@ -65,7 +65,7 @@ from sensor_msgs.msg import JointState, PointCloud2
 
 from ..core.model.errormodel import DEFAULT_RANGE_MARGIN, STATUS_NAMES
 from ..core.model.kinematics_model import published_model
-from ..wire.cdr import CloudEncoder
+from ..wire.cdr import CloudEncoder, ProbeEncoder
 from . import diagnostics as diag
 from .batch import (
     LEG_FIELDS,
@@ -78,7 +78,6 @@ from .batch import (
 from .kinematics_uncertainty import uncertainty_split
 from .messages import (
     CMM_FRAME,
-    ProbeEncoder,
     SampleError,
     legs_tuple_from_joint_state,
     ns_to_stamp,

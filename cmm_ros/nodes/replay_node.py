@@ -44,8 +44,10 @@ from typing import Any
 
 from rclpy.qos import QoSProfile
 
+from ..bag.info import bag_info
 from ..bag.qos import replay_profile
-from ..bag.reader import BagReadError, Limits, bag_info, iter_messages
+from ..bag.reader import iter_messages
+from ..bag.scan import BagReadError, Limits
 from ..bag.tf import TF_TYPE
 from ..bag.trust import UntrustedBag, check_topic
 from ..wire import COMMAND_TOPICS

@@ -16,7 +16,8 @@ from typing import Any
 
 from rclpy.parameter import Parameter
 
-from ..bag.reader import DEFAULT_LIMITS, Limits
+from ..bag.reader import DEFAULT_LIMITS
+from ..bag.scan import Limits
 from .params import ParameterError, ParamSpec
 from .tool_params import spec_overrides, spec_parser, spec_values
 

@@ -26,8 +26,8 @@ from ..bag.schemas import message_definition
 from ..bag.tf import TF_STATIC, TF_TYPE, encode_tf_message, static_transforms, tf_message_definition
 from ..ippdme.server import is_loopback as is_loopback_host
 from ..view_gate import DEFAULT_MAX_CLIENTS, ViewGate
-from .node_base import GuardedNode
-from .recorder_node import LATCHED_TOPICS, STACK_TOPIC_TYPES, message_class
+from .node_base import GuardedNode, message_class
+from .recorder_node import LATCHED_TOPICS, STACK_TOPIC_TYPES
 
 __all__ = ['FoxgloveBridge', 'start_server']
 

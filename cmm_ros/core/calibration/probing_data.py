@@ -255,7 +255,7 @@ def virtual_machine(nominal: Geometry, tolerances: Any, seed: int) -> Geometry:
     ``draw_true_geometry(nominal, tolerances, numpy.random.default_rng(seed))``: every
     parameter uniform within its tolerance, leg zero offsets included.
     """
-    from ..simulation.simulator import draw_true_geometry
+    from ..model.machines import draw_true_geometry
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise CalibrationError(f'seed must be a non-negative integer, got {seed!r}')
     return draw_true_geometry(nominal, tolerances, np.random.default_rng(int(seed)))

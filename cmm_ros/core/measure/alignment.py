@@ -31,7 +31,7 @@ import numpy as np
 
 from ..arrays import FloatArray, as_float_array
 from ..calibration.artifact import ArtifactError, best_fit_rigid
-from .features import LineFit, PlaneFit, PointFit
+from .fit_results import LineFit, PlaneFit, PointFit
 
 __all__ = ['AlignmentError', 'PartFrame', 'align_321', 'best_fit_frame']
 

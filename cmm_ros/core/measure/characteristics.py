@@ -38,15 +38,7 @@ import numpy as np
 
 from ..arrays import FloatArray, as_float_array
 from .alignment import PartFrame
-from .features import (
-    CircleFit,
-    ConeFit,
-    CylinderFit,
-    LineFit,
-    PlaneFit,
-    PointFit,
-    SphereFit,
-)
+from .fit_results import CircleFit, ConeFit, CylinderFit, LineFit, PlaneFit, PointFit, SphereFit
 
 __all__ = ['CharacteristicError', 'CharacteristicKind', 'CHARACTERISTIC_KINDS',
            'evaluate_characteristic', 'diameter', 'radius', 'centre', 'centre_coordinate',

@@ -164,7 +164,7 @@ def fit_features(program: Program, contacts: Mapping[str, Contacts]
     ProgramError
         A feature of the program has no contacts, or contacts name an unknown feature.
     """
-    from .features import FitError
+    from .fit_common import FitError
     unknown = sorted(set(contacts) - {f.name for f in program.features})
     if unknown:
         raise ProgramError(f'contacts for {unknown[0]!r}: the program has no such feature')

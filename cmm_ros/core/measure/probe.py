@@ -58,7 +58,8 @@ import numpy as np
 from ..arrays import BoolArray, FloatArray, Int64Array
 from ..model.geometry import Geometry
 from ..simulation.simulator import PICOMETRE, measure_legs
-from .workpiece import Workpiece, path_collides, touch
+from .contact import path_collides, touch
+from .workpiece import Workpiece
 
 __all__ = ['TouchProbe', 'ProbingResult', 'ProbingPlan', 'plan_probing', 'simulate_probing',
            'OUTCOMES', 'CONTACT', 'SURFACE_NOT_FOUND', 'COLLISION']

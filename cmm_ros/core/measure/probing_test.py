@@ -156,9 +156,10 @@ def run_probing_test(model: Geometry, true_geometry: Geometry, probe: Any,
     ProbingTestResult
     """
     from ..model.kinematics import forward_masked
-    from .features import fit_sphere
+    from .fit_linear import fit_sphere
     from .probe import simulate_probing
-    from .taskmc import CLEARANCE, effective_tip_radius
+    from .taskmc import CLEARANCE
+    from .taskpopulation import effective_tip_radius
     for name, v in (('mpe_form', mpe_form), ('mpe_size', mpe_size)):
         if not (math.isfinite(v) and v > 0):
             raise ProbingTestError(f'{name} must be finite and > 0 m, got {v!r}')

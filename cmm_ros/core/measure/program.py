@@ -412,7 +412,8 @@ _WP_PATH = re.compile(r'workpiece\.features\[(\d+)\]\.?')
 
 def _nominal_workpiece(name: str, features: Sequence[FeatureSpec]) -> Any:
     """The nominal features as a Workpiece (WorkpieceError -> ProgramError, path mapped)."""
-    from .workpiece import Workpiece, WorkpieceError
+    from .workpiece import Workpiece
+    from .wpcheck import WorkpieceError
     doc = {'workpiece': {'name': name, 'features': [
         {'name': f.name, 'kind': f.kind, **dict(f.nominal)} for f in features]}}
     try:

@@ -93,7 +93,7 @@ def batch_values(program: Program, centres: Any, directions: Any, slices: dict[s
     (M, K) float array
         m or rad, in the program's characteristic order.
     """
-    from .features import FitError
+    from .fit_common import FitError
     c = np.asarray(centres, dtype=float)
     d = np.asarray(directions, dtype=float)
     if not np.isfinite(c).all():
@@ -143,7 +143,8 @@ def cylinder_batch(points: Any, reference: Any, tip_radius: float, iterations: i
     CylinderFit
         Batched: point (M, 3), axis (M, 3), radius (M,), residuals (M, N), form (M,).
     """
-    from .features import CylinderFit, FitError
+    from .fit_common import FitError
+    from .fit_results import CylinderFit
     p = np.asarray(points, dtype=float)
     a_ref = np.asarray(reference.axis, dtype=float)
     inner = bool(reference.inner)

@@ -214,7 +214,7 @@ def _mc_config(config: Any, artifact: Any, seed: int, samples: int, calibrated: 
 def _rows(program: Program, task: TaskMonteCarlo, values: FloatArray, truth: FloatArray,
           errors: FloatArray) -> list[CoverageRow]:
     """One :class:`CoverageRow` per two-sided characteristic."""
-    from ..uncertainty.coverage import clopper_pearson
+    from ..uncertainty.coverage_counts import clopper_pearson
     rows = []
     for j, (ch, u) in enumerate(zip(program.characteristics, task.characteristics,
                                     strict=True)):

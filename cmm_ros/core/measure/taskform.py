@@ -91,7 +91,7 @@ def stated_forms(program: Program, workpiece: Any | None = None) -> dict[str, An
     else the form of the workpiece's feature of the same name (the part's stated form),
     when a workpiece is given and has that feature.
     """
-    from .workpiece import FormError
+    from .form import FormError
     out: dict[str, Any] = {}
     names = set() if workpiece is None else {f.name for f in workpiece.features}
     for spec in program.features:
@@ -114,7 +114,7 @@ def stated_form(program: Program, forms: Mapping[str, Any], slices: Mapping[str,
     The lobing is evaluated on the program's nominal features (part frame) at their
     nominal probing points, the stated phase replaced by 0 and pi/2.
     """
-    from .workpiece import FormError
+    from .form import FormError
     unknown = sorted(set(forms) - {f.name for f in program.features})
     if unknown:
         raise ValueError(f'stated form for {unknown[0]!r}: the program has no such feature')

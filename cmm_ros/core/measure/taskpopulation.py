@@ -23,7 +23,8 @@ import numpy as np
 from ..arrays import FloatArray
 from ..model.config import Tolerances
 from ..model.geometry import Geometry
-from ..uncertainty.coverage import draw_deviations, machine_offsets
+from ..model.machines import build_deviations as draw_deviations
+from ..model.machines import machine_offsets
 from ..uncertainty.task import draw_parameter_deviations
 
 __all__ = ['BEFORE', 'AFTER', 'K', 'MachinePopulation', 'population_of', 'draw_machines',

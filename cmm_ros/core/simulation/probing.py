@@ -122,13 +122,13 @@ class WorkpieceWorld:
 
     def touch(self, start: FloatArray, direction: FloatArray, tip_radius: float,
               max_travel: float) -> FloatArray:
-        from ..measure.workpiece import touch
+        from ..measure.contact import touch
         res = touch(self.workpiece, start, direction, tip_radius, max_travel)
         return np.asarray(res.travel, dtype=float)
 
     def collides(self, start: FloatArray, end: FloatArray, tip_radius: float
                  ) -> BoolArray:
-        from ..measure.workpiece import path_collides
+        from ..measure.contact import path_collides
         return np.asarray(path_collides(self.workpiece, start, end, tip_radius), dtype=bool)
 
 

@@ -34,9 +34,10 @@ import numpy as np
 
 from ..arrays import FloatArray
 from ..model.config import Tolerances
-from ..model.errormodel import K95_3D, KinematicsModel
+from ..model.errormodel import K95_3D
 from ..model.geometry import Geometry
 from ..model.kinematics import physical_lengths
+from ..model.kinematics_model import KinematicsModel
 from ..model.layout import FRAME_ANGLES, FRAME_RADII, N_PARAMS, PLATFORM_ANGLES, PLATFORM_RADII
 from ..model.machines import BUILD_DISTRIBUTIONS, machine_offsets
 from ..model.machines import build_deviations as draw_deviations

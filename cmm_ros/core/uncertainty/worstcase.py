@@ -118,7 +118,7 @@ def corner_errors(points: Any, geometry: Geometry, deviations: Any) -> FloatArra
     (M, P, 3) float array, m
         Computed minus true position.
     """
-    from .coverage import machine_offsets
+    from ..model.machines import machine_offsets
     pts, _ = as_points(points)
     a, b, o = machine_offsets(geometry, deviations)
     legs = physical_lengths(pts[None], a[:, None, :], b[:, None, :]) - o[:, None, :]
