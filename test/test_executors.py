@@ -64,6 +64,34 @@ def test_multi_executor_shutdown_returns_with_no_callback_running(ros_context) -
         node.destroy_node()
 
 
+@pytest.mark.filterwarnings('ignore:MultiThreadedExecutor is used with a single thread')
+def test_multi_executor_shutdown_is_bounded(ros_context) -> None:
+    """A callback that does not return does not hang the shutdown: it waits timeout_sec
+    and says False."""
+    ex = make_executor('multi', ros_context, num_threads=1)
+    node = rclpy.create_node('executor_bound_test', context=ros_context)
+    started = threading.Event()
+    release = threading.Event()
+
+    def stuck() -> None:
+        started.set()
+        release.wait(30.0)
+
+    guard = node.create_guard_condition(stuck)
+    ex.add_node(node)
+    try:
+        guard.trigger()
+        for _ in range(100):  # bounded
+            ex.spin_once(timeout_sec=0.1)
+            if started.is_set():
+                break
+        assert started.is_set()
+        assert ex.shutdown(timeout_sec=0.2) is False
+    finally:
+        release.set()
+        node.destroy_node()
+
+
 @pytest.mark.parametrize('kind', EXECUTORS)
 def test_every_executor_shuts_down_then_its_nodes_go(ros_context, kind) -> None:
     """The order the stack tears down in (executor, then nodes) works for every kind."""

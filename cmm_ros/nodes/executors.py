@@ -17,7 +17,7 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-__all__ = ['EXECUTORS', 'make_executor']
+__all__ = ['EXECUTORS', 'DRAIN_TIMEOUT', 'make_executor']
 
 #: Executor names accepted by :func:`make_executor` (the first is the default).
 EXECUTORS = ('events', 'single', 'multi')
@@ -53,6 +53,11 @@ def make_executor(kind: str = 'events', context: Any = None,
         sys.stderr = saved
 
 
+#: Longest wait of a draining shutdown for the callbacks still running, s (a shutdown
+#: without a timeout would wait for ever on a callback that never returns).
+DRAIN_TIMEOUT = 10.0
+
+
 def _draining_multi_threaded(num_threads: int | None, context: Any) -> Any:
     """rclpy's MultiThreadedExecutor whose ``shutdown()`` also ends its thread pool.
 
@@ -62,20 +67,31 @@ def _draining_multi_threaded(num_threads: int | None, context: Any) -> Any:
     ``shutdown()`` could still be in one of its callbacks, or get one queued before
     (printed at exit: ``The following exception was never retrieved: cannot use
     Destroyable because destruction was requested``). Here ``shutdown()`` cancels the
-    callbacks not started yet and waits for the running ones; then the nodes can go
-    (test/test_executors.py).
+    callbacks not started yet and waits for the running ones (``timeout_sec``, at most
+    :data:`DRAIN_TIMEOUT` when None; False if one is still running then), before rclpy's
+    own shutdown; then the nodes can go (test/test_executors.py). Called once spinning has
+    stopped, as the session stack and the node runner do.
     """
+    import time
+
     from rclpy.executors import MultiThreadedExecutor
 
     class DrainingMultiThreadedExecutor(MultiThreadedExecutor):
         def shutdown(self, timeout_sec: float | None = None) -> bool:
-            done = bool(super().shutdown(timeout_sec))
+            # the pool first: a callback finishing after rclpy's shutdown would trigger its
+            # destroyed guard condition ('Unhandled exception in done callback')
+            limit = DRAIN_TIMEOUT if timeout_sec is None or timeout_sec < 0 else timeout_sec
+            end = time.monotonic() + limit
+            drained = True
             pool = getattr(self, '_executor', None)  # rclpy's ThreadPoolExecutor
             if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
+                pool.shutdown(wait=False, cancel_futures=True)
+                for thread in list(getattr(pool, '_threads', ())):
+                    thread.join(max(0.0, end - time.monotonic()))
+                    drained = drained and not thread.is_alive()
             for task in list(getattr(self, '_futures', ())):  # the handlers handed out
-                if not task.done():
+                if not task.done() and not task.executing():
                     task.cancel()  # never started: closes its coroutine (no warning)
-            return done
+            return bool(super().shutdown(timeout_sec)) and drained
 
     return DrainingMultiThreadedExecutor(num_threads=num_threads, context=context)

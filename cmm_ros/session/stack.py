@@ -114,7 +114,6 @@ class Stack:
         self.executor: Any = None
         self.nodes: list[Any] = []
         self._side: SideExecutor | None = None
-        self._side_nodes: list[Any] = []
         self._sigint = _DeferredSigint()
 
     def __enter__(self) -> Stack:
@@ -146,7 +145,6 @@ class Stack:
                 from ..nodes.rclpy_adapter import SideExecutor
                 self._side = SideExecutor(self.context, name='session_side_executor')
             self._side.add_node(node)
-            self._side_nodes.append(node)
             self._side.start()
         else:
             self.executor.add_node(node)
