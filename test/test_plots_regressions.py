@@ -239,6 +239,7 @@ def test_demo_calibration_step_writes_the_residuals_figure(
     from cmm_ros.cli import demo
     from cmm_ros.core.calibration import fit
     from cmm_ros.core.calibration.artifact import load_artifact, load_plan
+    from cmm_ros.core.calibration.probing_data import virtual_machine
     bag, plan_file = calibration_bag
     results: list[Any] = []
     identify = fit.identify
@@ -249,7 +250,7 @@ def test_demo_calibration_step_writes_the_residuals_figure(
 
     monkeypatch.setattr(fit, 'identify', spy)
     cfg = load_config(None)
-    true = fit.virtual_machine(cfg.geometry, cfg.tolerances, 0)
+    true = virtual_machine(cfg.geometry, cfg.tolerances, 0)
     cal_file = tmp_path / 'calibrated.yaml'
     demo._calibrate(bag, load_plan(plan_file), load_artifact(DEFAULT_ARTIFACT), cfg, true, 0,
                     cal_file, lambda s: None)
