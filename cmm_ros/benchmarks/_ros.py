@@ -15,10 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..nodes.processes import Proc, exe, ros_env, spin_for, spin_until
-
-__all__ = ['EXECUTORS', 'make_executor', 'EchoNode', 'StampSink', 'spin_until', 'ros_env', 'exe',
-           'Proc', 'median', 'machine_info', 'spin_for']
+__all__ = ['EXECUTORS', 'make_executor', 'EchoNode', 'StampSink', 'median', 'machine_info']
 
 EXECUTORS = ('single', 'multi', 'events')
 

@@ -290,39 +290,35 @@ def covariance_path(out: Path) -> Path:
     return out.with_name(out.stem + '.covariance.yaml')
 
 
-def calibrated_config(result: CalibrationResult, config: CmmConfig) -> CmmConfig:
-    """The configuration the calibrated parameters file states: the identified geometry,
-    ``config``'s tolerances and convention, the posterior as ``tolerance.covariance``."""
-    return CmmConfig(result.geometry, config.tolerances, config.convention,
-                     config.coverage_factor, result.covariance_canonical)
-
-
-def loading_refusal(result: CalibrationResult, config: CmmConfig) -> str | None:
-    """Why the nodes would refuse the calibrated configuration (its covariance claims less
-    than :data:`~cmm_ros.core.model.config.COVARIANCE_FLOOR` of the tolerances along some
+def loading_refusal(cal: CmmConfig, method: str) -> str | None:
+    """Why the nodes would refuse the calibrated configuration ``cal`` of a fit by
+    ``method`` (its covariance claims less than
+    :data:`~cmm_ros.core.model.config.COVARIANCE_FLOOR` of the tolerances along some
     kinematic direction, as a datum fit's does along the directions its datum fixes), or
     None when they load it."""
-    ratio = covariance_ratio(calibrated_config(result, config))
+    ratio = covariance_ratio(cal)
     if ratio >= COVARIANCE_FLOOR:
         return None
     why = (f'its covariance claims {ratio:.3g} of the tolerances along one kinematic '
            f'direction (at least {COVARIANCE_FLOOR:g} accepted), which the nodes refuse '
            'unless tolerance.allow_implausible_covariance is set')
-    if result.method != 'map':
+    if method != 'map':
         why += ('; a datum fit (--no-prior) fixes 3 directions by its datum instead of '
                 'measuring them: the MAP fit (without --no-prior) writes a file they load')
     return why
 
 
 def write_calibration(result: CalibrationResult, config: CmmConfig, out: Path,
-                      extra: dict[str, Any]) -> Path:
-    """Write the calibrated parameters file and its covariance companion."""
+                      extra: dict[str, Any]) -> tuple[Path, str | None]:
+    """Write the calibrated parameters file and its covariance companion; returns the
+    companion's path and why the nodes would refuse the file (None: they load it)."""
     from ._common import to_jsonable
-    cal = calibrated_config(result, config)
+    cal = CmmConfig(result.geometry, config.tolerances, config.convention,
+                    config.coverage_factor, result.covariance_canonical)
     cov_file = covariance_path(out)
     fit = ('MAP fit with the tolerance prior' if result.method == 'map'
            else 'least squares with an inner-constraint datum (no prior)')
-    refusal = loading_refusal(result, config)
+    refusal = loading_refusal(cal, result.method)
     use = ('use as\n# --config or --params-file.\n' if refusal is None else 'NOT loadable\n'
            + textwrap.fill(f'as it is: {refusal}.', 90, initial_indent='# ',
                            subsequent_indent='# ') + '\n')
@@ -345,7 +341,7 @@ def write_calibration(result: CalibrationResult, config: CmmConfig, out: Path,
     cov_file.write_text('# Calibration report and parameter covariance (SI: m, m^2, rad).\n'
                         + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,
                                          width=120))
-    return cov_file
+    return cov_file, refusal
 
 
 # ---------------------------------------------------------------- handlers
@@ -422,9 +418,8 @@ def _calibrate(args: argparse.Namespace) -> int:
 
     files: dict[str, str] = {}
     if args.out is not None:
-        cov = write_calibration(result, cfg, args.out, extra)
+        cov, refusal = write_calibration(result, cfg, args.out, extra)
         files = {'parameters': str(args.out), 'covariance': str(cov)}
-        refusal = loading_refusal(result, cfg)
         if refusal is not None:
             files['refused'] = refusal
     if args.plot is not None:
